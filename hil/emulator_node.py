@@ -2,10 +2,10 @@
 the control bus (sim-only IDs). It owns the bench's clock: one cycle per period T.
 
 Lockstep: sample k is sent when every enabled axis has answered cycle k-1 with its torque.
-Realtime: samples go out on absolute deadlines t0 + k T; the plant integrates as soon as
-the torques of the cycle are in (or at the latest `late_margin` before the next deadline,
-holding the previous setpoint of an axis that is late, as an ODrive does), so each sample
-is ready and sent on time.
+Realtime: samples go out on absolute deadlines t0 + k T; the plant integrates from mid-period
+on, once the torques of the cycle are in (or at the latest `late_margin` before the next
+deadline, holding the previous setpoint of an axis that is late, as an ODrive does), so each
+sample is ready and sent on time.
 """
 
 from __future__ import annotations
@@ -193,6 +193,12 @@ class EmulatorNode(Node):
             if self.spec.lockstep:
                 self._collect_lockstep()
             else:
+                # torque(k) acts over the whole period whenever it arrives, so sleep on the
+                # timer to mid-period and take what came, instead of being woken by each
+                # torque frame: a frame that wakes a sleeping reader costs its sender (the
+                # servo) 20-50 us on a VM, a timer wake-up costs nobody else anything
+                self.clock.sleep_until(t0 + (k + 0.5) * T)
+                drain(self.drive_bus, self._on_drive)
                 cutoff = t0 + (k + 1) * T - late_margin
                 while not all(a.torque_seen for a in self.axes if a.torque_enabled):
                     left = cutoff - self.clock.now()

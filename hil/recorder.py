@@ -348,10 +348,11 @@ class RecorderNode(Node):
     def run(self) -> None:
         t_beat = 0.0
         while not self.stop:
-            if self._poll(0.02):
-                # Let frames pile up in the kernel (they carry kernel timestamps) and take
-                # them in batches: one wake-up per few cycles, not one per frame.
-                time.sleep(BATCH_S)
+            # Poll on a timer, never block on the buses: a frame that wakes a sleeping reader
+            # makes its sender pay for the wake-up (20-50 us on this VM, in the control loop).
+            # Frames wait in the kernel meanwhile, with their kernel timestamps.
+            self._poll(0.0)
+            time.sleep(BATCH_S)
             now = self.clock.now()
             if now - t_beat >= 0.01:  # NodeStatus every 10 ms, as the DBC's cycle time says
                 t_beat = now
