@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 from firmware_sim.dob import DobParams, DobState, dob_estimate, dob_update
 
@@ -41,8 +42,8 @@ class ServoParams:
     hold_K2: float = 900.0
     dob_enabled: bool = True
 
-    @property
-    def dob(self) -> DobParams:
+    @cached_property
+    def dob(self) -> DobParams:  # built once: its coefficients cost an exp()
         return DobParams(self.J_n, self.K_tn, self.g, self.T)
 
 

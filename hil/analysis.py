@@ -231,17 +231,35 @@ def _load_stream(path: Path, fh, size: int, progress) -> Log:
 def paired(*counters: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     """Cycles present in every stream (unwrapped 8-bit counters) and each stream's indices of them;
     of a cycle seen twice (a duplicated frame) the first frame is used."""
-    ks = [unwrap(c) for c in counters]
-    common = ks[0]
-    for k in ks[1:]:
-        common = np.intersect1d(common, k)
-    common = np.unique(common)
+    return paired_cycles(*(unwrap(c) for c in counters))
+
+
+def paired_cycles(*cycles: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """`paired` of already unwrapped counters."""
+    firsts = [first_of_each(k) for k in cycles]
+    common = firsts[0][0]
+    for uk, _ in firsts[1:]:
+        if _is_range(common) and _is_range(uk):
+            common = np.arange(max(common[0], uk[0]), min(common[-1], uk[-1]) + 1, dtype=np.int64)
+        else:
+            common = np.intersect1d(common, uk, assume_unique=True)
     idx = []
-    for k in ks:
-        # duplicated counters: keep the first frame of each cycle
-        uk, first = np.unique(k, return_index=True)
-        idx.append(first[np.searchsorted(uk, common)])
+    for uk, first in firsts:
+        idx.append(first[common - uk[0]] if _is_range(uk) else first[np.searchsorted(uk, common)])
     return common, idx
+
+
+def first_of_each(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """np.unique(k, return_index=True), without its sort when k is strictly increasing (a stream
+    with no duplicated or reordered frame: nearly always)."""
+    if len(k) < 2 or bool(np.all(k[1:] > k[:-1])):
+        return k, np.arange(len(k))
+    return np.unique(k, return_index=True)
+
+
+def _is_range(u: np.ndarray) -> bool:
+    """A sorted unique array with no gap: lo, lo + 1, ..., hi."""
+    return len(u) > 0 and int(u[-1]) - int(u[0]) == len(u) - 1
 
 
 def group_slot(db, base: str, j: int, first: str) -> tuple[str, int] | None:
@@ -332,7 +350,7 @@ def counter_check(counter: np.ndarray) -> dict[str, int]:
     if len(counter) < 2:
         return {"lost": 0, "duplicated": 0, "out_of_order": 0}
     s = unwrap(counter)
-    _, first = np.unique(s, return_index=True)
+    _, first = first_of_each(s)
     is_first = np.zeros(len(s), bool)
     is_first[first] = True
     prev_max = np.concatenate([[s[0]], np.maximum.accumulate(s)[:-1]])
@@ -343,11 +361,19 @@ def counter_check(counter: np.ndarray) -> dict[str, int]:
 
 def unwrap(counter: np.ndarray) -> np.ndarray:
     """Cycle index from an 8-bit counter (steps of 1..128 forward)."""
-    if len(counter) == 0:
-        return counter.astype(np.int64)
-    d = np.diff(counter.astype(np.int64)) % 256
-    d = np.where(d > 128, d - 256, d)
-    return np.concatenate([[int(counter[0])], int(counter[0]) + np.cumsum(d)])
+    c = counter.astype(np.int64)
+    if len(c) == 0:
+        return c
+    out = np.empty(len(c), np.int64)
+    out[0] = c[0]
+    # each step mod 256 into -127..128, in one pass: (d + 127) & 255 is (d + 127) mod 256
+    d = np.diff(c)
+    d += 127
+    d &= 255
+    d -= 127
+    np.cumsum(d, out=out[1:])
+    out[1:] += c[0]
+    return out
 
 
 # ---------------------------------------------------------- bus load

@@ -44,8 +44,9 @@ class ControllerNode(Node):
         self._buses.append(self.bus)
         self.q = np.zeros(self.n)
         self.qd = np.zeros(self.n)
-        self.counter = np.full(self.n, -1)
-        self.kj = np.full(self.n, -1)  # full cycle of each joint's freshest JointState
+        # per joint, as plain ints (checked on every frame, where numpy scalars cost more)
+        self.counter = [-1] * self.n  # 8-bit counter of the freshest JointState
+        self.kj = [-1] * self.n  # its full cycle
 
     def _heartbeat(self, cycle: int) -> None:
         self.hb_counter += 1
@@ -83,7 +84,7 @@ class ControllerNode(Node):
     def _gather_lockstep(self, k: int) -> int:
         want = k & 0xFF
         left = self.cfg.runtime.lockstep_timeout_s
-        while not self.stop and not np.all(self.counter == want):
+        while not self.stop and any(c != want for c in self.counter):
             msg = self.bus.recv(timeout=0.05)
             if msg is None:
                 left -= 0.05
@@ -98,7 +99,7 @@ class ControllerNode(Node):
         """The newest cycle any servo has reported (skipping a backlog), once every joint has
         reported it or T/2 after it arrived; late joints count as stale and keep their last state."""
         deadline = self.clock.now() + 0.5
-        while not self.stop and int(self.kj.max()) <= done:
+        while not self.stop and max(self.kj) <= done:
             left = deadline - self.clock.now()
             if left <= 0:
                 raise self.fault("JointState frames stopped arriving")
@@ -106,16 +107,16 @@ class ControllerNode(Node):
             if msg is not None:
                 self._on_frame(msg)
                 drain(self.bus, self._on_frame)
-        k = int(self.kj.max())
+        k = max(self.kj)
         cutoff = self.clock.now() + 0.5 * self.cfg.period_s
-        while not self.stop and not np.all(self.kj >= k):
+        while not self.stop and min(self.kj) < k:
             left = cutoff - self.clock.now()
             if left <= 0:
                 break
             msg = self.bus.recv(timeout=left)
             if msg is not None:
                 self._on_frame(msg)
-        self.stale += int(np.sum(self.kj < k))
+        self.stale += sum(kj < k for kj in self.kj)
         return k
 
     def run(self) -> None:
@@ -133,7 +134,7 @@ class ControllerNode(Node):
             for j in range(self.n):
                 # AccRef_j answers JointState_j: it carries that frame's counter, so each servo
                 # matches its own cycle even when the drives' cycles are offset (real drives)
-                self.bus.send(cc.acc_ref(j, float(out.acc_ref[j]), int(self.counter[j])))
+                self.bus.send(cc.acc_ref(j, float(out.acc_ref[j]), self.counter[j]))
             if out.q_cmd is not None:
                 for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd):
                     self.bus.send(m)

@@ -17,7 +17,7 @@ import numpy as np
 from hil import config as config_mod
 from hil.bench import BenchSpec
 from hil.codec import NODE_RECORDER
-from hil.emulator import Axis, Plant
+from hil.emulator import Axis, Plant, Sample
 from hil.kinematics import load_model
 from hil.runtime import Node, drain, wait_for
 
@@ -79,24 +79,24 @@ class EmulatorNode(Node):
     def _heartbeat(self, axis: Axis) -> None:
         self.drive_bus.send(self.spec.drive.heartbeat(axis.node_id, axis.error, axis.state))
 
-    def _send_sample(self, k: int) -> None:
+    def _send_sample(self, k: int) -> Sample:
         """The drive side of sample k: what the servos wait for, sent first and alone."""
-        s = self._sample = self.plant.sample()
+        s = self.plant.sample()
         dc = self.spec.drive
         for j, axis in enumerate(self.axes):
             self.drive_bus.send(dc.encoder_estimates(axis.node_id, float(s.pos_rev[j]), float(s.vel_rev_s[j])))
         if k % self.hb_cycles == 0:
             for a in self.axes:
                 self._heartbeat(a)
+        return s
 
-    def _send_truth(self, k: int) -> None:
-        """Sim-only ground truth of sample k, sent while the emulator would wait anyway
-        (after the cycle's torques), so it never delays the servos."""
-        s, cc = self._sample, self.spec.control
+    def _send_truth(self, k: int, s: Sample, applied: int) -> None:
+        """Sim-only ground truth of sample k and the axes that applied torque over period k.
+        Sent after the next sample, while the servos compute: off the loop's critical path."""
+        cc = self.spec.control
         c = k & 0xFF
         for m in cc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot, TauDis=s.tau_dis):
             self.control_bus.send(m)
-        applied = sum(1 << j for j, a in enumerate(self.axes) if a.torque_enabled) & 0xFF
         self.control_bus.send(cc.encode("SimTick", {"Cycle": k, "Applied": applied}, c))
 
     # ---------------------------------------------------------------- phases
@@ -156,10 +156,11 @@ class EmulatorNode(Node):
                 raise self.fault(f"recorder stalled at cycle {self.recorder_cycle}")
             self._on_control(m)
 
-    def _step_plant(self) -> None:
-        enabled = np.array([a.torque_enabled for a in self.axes])
-        cmd = np.array([a.input_torque for a in self.axes])
-        self.plant.step(cmd, enabled)
+    def _step_plant(self) -> int:
+        """One period with the axes' setpoints; returns the mask of the axes that applied torque."""
+        enabled = [a.torque_enabled for a in self.axes]
+        self.plant.step(np.array([a.input_torque for a in self.axes]), np.array(enabled))
+        return sum(1 << j for j, on in enumerate(enabled) if on) & 0xFF
 
     def run(self) -> None:
         cfg, T = self.cfg, self.cfg.period_s
@@ -170,6 +171,7 @@ class EmulatorNode(Node):
         self.skipped = 0
         self.status.event("schedule", t0_wall_ns=time.time_ns() + 2_000_000, period_s=T)
         k = 0
+        truth = None  # ground truth of the last period, sent after the next sample
         while k < n and not self.stop:
             self.cycle = k
             if self.spec.lockstep:
@@ -189,7 +191,9 @@ class EmulatorNode(Node):
                 self.clock.sleep_until(t0 + k * T, busy)
             for a in self.axes:
                 a.torque_seen = False
-            self._send_sample(k)
+            sample = self._send_sample(k)
+            if truth is not None:
+                self._send_truth(*truth)
             if self.spec.lockstep:
                 self._collect_lockstep()
             else:
@@ -208,10 +212,11 @@ class EmulatorNode(Node):
                     msg = self.drive_bus.recv(timeout=left)
                     if msg is not None:
                         self._on_drive(msg)
-            self._send_truth(k)
-            self._step_plant()
+            truth = (k, sample, self._step_plant())
             self.status.beat(state="run", cycle=k + 1, misses=self.late + self.skipped)
             k += 1
+        if truth is not None:
+            self._send_truth(*truth)
         self.cycle = n
         self.status.beat(force=True, state="done", cycle=n, misses=self.late + self.skipped)
         self.status.event("done", cycle=n, late=self.late, skipped=self.skipped)
