@@ -34,10 +34,14 @@ import numpy as np
 T = 0.001
 
 
-def empty_loop(duration: float, busy: float, out: str, start_evt) -> None:
-    """No work, the emulator's schedule: sleep to deadline - busy, spin, record the wake time."""
+def empty_loop(duration: float, busy: float, out: str, start_evt, rt: bool) -> None:
+    """No work, the emulator's schedule: sleep to deadline - busy, spin, record the wake time.
+    With `rt`, it gets what `--rt` gives the emulator (SCHED_FIFO at the emulator's priority)."""
+    from hil.rt import apply_rt
     from hil.runtime import Clock
 
+    if rt:
+        apply_rt("emulator")
     clock = Clock()
     n = int(duration / T)
     wake = np.zeros(n, dtype=np.int64)
@@ -80,6 +84,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--scenario", default="paper-fig15")
+    ap.add_argument("--rt", action="store_true", help="run the bench with --rt, and the empty loop likewise")
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if not a.in_netns and os.geteuid() == 0 and subprocess.run(
@@ -92,10 +97,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         ctx = mp.get_context("spawn")
         evt = ctx.Event()
-        empty = ctx.Process(target=empty_loop, args=(a.duration + 8.0, busy, f"{tmp}/empty.npz", evt))
+        empty = ctx.Process(target=empty_loop, args=(a.duration + 8.0, busy, f"{tmp}/empty.npz", evt, a.rt))
         empty.start()
         bench = subprocess.Popen([sys.executable, "-m", "hil.cli", "up", a.scenario, "--bus", "udp",
-                                  "--duration", str(a.duration), "--out", tmp],
+                                  "--duration", str(a.duration), "--out", tmp, *(["--rt"] if a.rt else [])],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         evt.set()  # the empty loop covers the bench's start-up and the whole run
         out, err = bench.communicate()
@@ -142,6 +147,7 @@ def main() -> None:
     period = np.diff(ts) / 1e6
     res = {
         "duration_s": a.duration,
+        "rt": a.rt,
         "cycles_scheduled": n_sched,
         "cycles_sampled": int(len(ts)),
         "bench_miss_rate_pct": round(100 * bench_rate, 3),

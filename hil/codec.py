@@ -147,6 +147,7 @@ class CompiledLayout:
         if any(s.byte_order != "little_endian" or s.multiplexer_ids for s in msg.signals):
             raise ValueError(f"{msg.name}: only little-endian, non-multiplexed layouts compile")
         self.name, self.length = msg.name, msg.length
+        self.names = tuple(sg.name for sg in msg.signals)  # DBC signal order, as values() returns them
         items = []  # (byte offset, struct code, [signals])
         bitbytes: dict[int, list] = {}
         for sg in msg.signals:
@@ -160,7 +161,7 @@ class CompiledLayout:
         items += [(byte, "B", sigs) for byte, sigs in bitbytes.items()]
         items.sort(key=lambda it: it[0])
         fmt, pos = "<", 0
-        enc_args, fast_args, dec_lines, ns = [], [], [], {}
+        enc_args, fast_args, exprs, ns = [], [], {}, {}
         for i, (byte, code, sigs) in enumerate(items):
             if byte < pos:
                 raise ValueError(f"{msg.name}: overlapping signals at byte {byte}")
@@ -178,13 +179,13 @@ class CompiledLayout:
                     enc_args.append(f"min(max(round((v.get({sg.name!r}, 0) - o{i}) / s{i}), {lo}), {hi})")
                     fast_args.append(f"round((v.get({sg.name!r}, 0) - o{i}) / s{i})")
                 plain = sg.scale == 1 and sg.offset == 0
-                dec_lines.append(f"{sg.name!r}: r[{i}]" + ("" if plain else f" * s{i} + o{i}"))
+                exprs[sg.name] = f"r[{i}]" + ("" if plain else f" * s{i} + o{i}")
             else:  # flag bits packed into one byte
                 parts = []
                 for sg in sigs:
                     sh, mask = sg.start % 8, (1 << sg.length) - 1
                     parts.append(f"((int(v.get({sg.name!r}, 0)) & {mask}) << {sh})")
-                    dec_lines.append(f"{sg.name!r}: (r[{i}] >> {sh}) & {mask}")
+                    exprs[sg.name] = f"(r[{i}] >> {sh}) & {mask}"
                 enc_args.append(" | ".join(parts))
                 fast_args.append(enc_args[-1])
         self.fmt = fmt + "x" * (self.length - pos)
@@ -195,10 +196,11 @@ class CompiledLayout:
         # then does the saturating path run
         src = (f"def encode(v):\n    try:\n        return bytearray(_pack({', '.join(fast_args)}))\n"
                f"    except _error:\n        return bytearray(_pack({', '.join(enc_args)}))\n"
-               f"def decode(d):\n    r = _unpack(d)\n    return {{{', '.join(dec_lines)}}}\n")
+               f"def decode(d):\n    r = _unpack(d)\n    return {{{', '.join(f'{n!r}: {e}' for n, e in exprs.items())}}}\n"
+               f"def values(d):\n    r = _unpack(d)\n    return ({''.join(exprs[n] + ', ' for n in self.names)})\n")
         exec(compile(src, f"<dbc {msg.name}>", "exec"), ns)
-        self.encode, self.decode = ns["encode"], ns["decode"]
-        self.names = tuple(sg.name for sg in msg.signals)
+        # decode: {signal: value}; values: the same values as a tuple in DBC signal order
+        self.encode, self.decode, self.values = ns["encode"], ns["decode"], ns["values"]
 
 
 @dataclass(frozen=True)
@@ -272,6 +274,11 @@ class _Codec:
 
     def decode(self, frame_id: int, data: bytes) -> tuple[_Layout, dict]:
         """Decode one frame. Raises DecodeError (CrcError on a failed E2E check)."""
+        lay = self.check(frame_id, data)
+        return lay, lay.fast.decode(data)
+
+    def check(self, frame_id: int, data: bytes) -> _Layout:
+        """The layout of a frame that passes the length and E2E checks; raises DecodeError."""
         lay = self._by_id.get(frame_id)
         if lay is None:
             raise DecodeError(f"unknown frame id 0x{frame_id:X}")
@@ -280,7 +287,7 @@ class _Codec:
             raise DecodeError(f"{m.name}: length {len(data)}, DBC says {m.length}")
         if lay.crc_byte is not None and data[lay.crc_byte] != crc8_j1850(lay.id_bytes + data[: lay.crc_byte]):
             raise CrcError(f"{m.name}: CRC mismatch")
-        return lay, lay.fast.decode(data)
+        return lay
 
 
 class ControlCodec(_Codec):

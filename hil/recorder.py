@@ -164,12 +164,14 @@ class MCAPRecorder(can.Listener):
                         for name in codecs}
         self._batch = {name: PackedBatch() for name in codecs}
         self._ev = self._channel("/hil/events", self._schema("hil.Event", EVENT_SCHEMA))
-        self._dec: dict[tuple[str, int], tuple[object, tuple[str, ...], str]] = {}
+        self._dec: dict[tuple[str, int], tuple[object, str, int | None]] = {}
         for name, c in codecs.items():
             for m in c.db.messages:
+                names, tmpl = _json_template(m)
                 self._dec[(name, m.frame_id)] = (
                     self._channel(f"/dbc/{name}/{m.name}", self._schema(f"dbc.{m.name}", _signal_schema(m))),
-                    *_json_template(m))
+                    tmpl, names.index("Cycle") if m.name == "SimTick" else None)  # SimTick: lockstep progress
+        self._raw_head: dict[tuple, str] = {}  # the raw JSON up to the data, per kind of frame
         self._w.write_metadata("hil.run", metadata)
         now = time.time_ns()
         for fname, (media, data) in attachments.items():
@@ -194,21 +196,26 @@ class MCAPRecorder(can.Listener):
         batch.add(t, msg, data)
         if len(batch) >= PACKED_BATCH:
             self._flush_packed(bus_name)
-        self._raw[bus_name].log(('{"id":%d,"is_extended":%s,"is_fd":%s,"dlc":%d,"data":[%s]}' % (
-            msg.arbitration_id, "true" if msg.is_extended_id else "false", "true" if msg.is_fd else "false",
-            len(data), ",".join(map(str, data)))).encode(), log_time=t)
+        key = (bus_name, msg.arbitration_id, msg.is_extended_id, msg.is_fd, len(data))
+        head = self._raw_head.get(key)
+        if head is None:
+            head = self._raw_head[key] = '{"id":%d,"is_extended":%s,"is_fd":%s,"dlc":%d,"data":[' % (
+                msg.arbitration_id, "true" if msg.is_extended_id else "false",
+                "true" if msg.is_fd else "false", len(data))
+        self._raw[bus_name].log((head + ",".join(map(str, data)) + "]}").encode(), log_time=t)
         try:
-            lay, sig = self.codecs[bus_name].decode(msg.arbitration_id, data)
+            lay = self.codecs[bus_name].check(msg.arbitration_id, data)
         except DecodeError as exc:
             if "unknown frame id" in str(exc):
                 st.unknown += 1
             else:
                 st.corrupt += 1
             return
-        if lay.base == "SimTick":
-            self.last_tick = int(sig["Cycle"])
-        chan, names, tmpl = self._dec[(bus_name, msg.arbitration_id)]
-        chan.log((tmpl % tuple(sig[n] for n in names)).encode(), log_time=t)
+        values = lay.fast.values(data)
+        chan, tmpl, tick_at = self._dec[(bus_name, msg.arbitration_id)]
+        chan.log((tmpl % values).encode(), log_time=t)
+        if tick_at is not None:
+            self.last_tick = int(values[tick_at])
 
     def _flush_packed(self, bus_name: str) -> None:
         if len(self._batch[bus_name]):
@@ -274,6 +281,7 @@ def run_attachments(spec: BenchSpec) -> dict[str, tuple[str, bytes]]:
 
 
 BATCH_S = 0.002
+POLL_MAX = 4096  # frames per bus and poll
 DRAIN_S = 1.0
 
 
@@ -293,14 +301,17 @@ class RecorderNode(Node):
         # Off the control loop's CPU: the recorder runs only when a core would idle
         # (SCHED_IDLE; nice 19 where that is refused). It is off the critical path, the
         # kernel buffers (16 MiB a bus) absorb its lag, lockstep backpressure bounds it, and a
-        # kernel drop would still be counted (SO_RXQ_OVFL) and reported.
-        try:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        except (OSError, AttributeError):
+        # kernel drop would still be counted (SO_RXQ_OVFL) and reported. With --rt the loop's
+        # SCHED_FIFO nodes preempt it anyway, and SCHED_IDLE would let any other busy process
+        # on the machine starve it: it stays a normal process then.
+        if not self.rt:
             try:
-                os.nice(19)
-            except OSError:
-                pass
+                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            except (OSError, AttributeError):
+                try:
+                    os.nice(19)
+                except OSError:
+                    pass
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.bus = {name: self.spec.open(name) for name in ("control", "drive")}
         self._buses += list(self.bus.values())
@@ -319,7 +330,12 @@ class RecorderNode(Node):
         for fd in ready:
             if fd in self._fds:
                 name, b = self._fds[fd]
-                while (msg := b.recv(timeout=0.0)) is not None:
+                # bounded, so a recorder that falls behind still beats its heartbeat; what
+                # it cannot take stays queued (and a kernel drop would be counted)
+                for _ in range(POLL_MAX):
+                    msg = b.recv(timeout=0.0)
+                    if msg is None:
+                        break
                     self.rec.record(name, msg)
                     n += 1
             else:
@@ -351,8 +367,8 @@ class RecorderNode(Node):
             # Poll on a timer, never block on the buses: a frame that wakes a sleeping reader
             # makes its sender pay for the wake-up (20-50 us on this VM, in the control loop).
             # Frames wait in the kernel meanwhile, with their kernel timestamps.
-            self._poll(0.0)
-            time.sleep(BATCH_S)
+            if self._poll(0.0) < POLL_MAX:  # caught up: let the next batch gather
+                time.sleep(BATCH_S)
             now = self.clock.now()
             if now - t_beat >= 0.01:  # NodeStatus every 10 ms, as the DBC's cycle time says
                 t_beat = now

@@ -142,6 +142,8 @@ def test_compiled_layouts_agree_with_cantools(cc, dc):
                 got = fast.decode(ref)
                 for k, v in dec.items():
                     assert got[k] == pytest.approx(v, rel=1e-6, abs=1e-9), (m.name, k)
+                # the recorder's tuple form: cantools' values, in the DBC's signal order
+                assert fast.values(ref) == pytest.approx([dec[s.name] for s in m.signals], rel=1e-6, abs=1e-9)
 
 
 def test_out_of_range_values_saturate_instead_of_wrapping(cc):
