@@ -28,6 +28,13 @@ STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about
 RECORDER_GRACE_S = 5.0  # the recorder drains (at most 1 s) and finalizes; never cut that short
 
 
+
+def node_env() -> dict[str, str]:
+    """The nodes' matrices are 3x3 to 6x6: BLAS worker threads would only spin and take the
+    CPU the loop needs (seen in a profile as blas_thread_server), so BLAS runs single-threaded."""
+    return {**os.environ, **{k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}}
+
+
 @dataclass
 class Proc:
     name: str
@@ -94,7 +101,7 @@ class Supervisor:
         argv = node_argv(role, self.ref, self.spec, self.overrides, joint,
                          self.path if role == "recorder" else None)
         p = subprocess.Popen(argv, stdout=subprocess.PIPE, stdin=subprocess.PIPE if role == "recorder" else
-                             subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+                             subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True, env=node_env())
         os.set_blocking(p.stdout.fileno(), False)
         proc = Proc(name, p)
         self.sel.register(p.stdout, selectors.EVENT_READ, proc)
