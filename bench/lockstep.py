@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Lockstep speed of the bench, next to a bare transport chain measured in the same run.
 
-    python bench/lockstep.py [--duration S] [--repeat N]
+    python bench/lockstep.py [--duration S] [--repeat N] [--rt]
 
 The bench: `hil up paper-fig15 --lockstep --bus udp` with 3 joints and the recorder on;
 its rate is taken from the log (SimTick timestamps, first to last), so process start-up
@@ -9,6 +9,9 @@ is not counted. The bare chain: the same processes, hops, frames per cycle and k
 filters on the same udp backend, doing no computation (no DBC codec, no DOB, no
 dynamics, a receive-only recorder). Runs alternate, bench and bare, so both see the
 same machine load. Runs inside a private network namespace where `unshare -n` works.
+
+With --rt the bench runs with `hil up --rt` and every bare-chain process gets the same
+scheduling as its bench counterpart (SCHED_FIFO at the role's priority, where permitted).
 """
 
 from __future__ import annotations
@@ -46,7 +49,15 @@ def _msg(i, n, fd=True):
     return can.Message(arbitration_id=i, is_extended_id=i > 0x7FF, is_fd=fd, data=bytes(n), check=False)
 
 
-def _bare_emulator(cycles, ready, go, result):
+def _rt(role, rt):
+    if rt:
+        from hil.rt import apply_rt
+
+        apply_rt(role)
+
+
+def _bare_emulator(cycles, ready, go, result, rt):
+    _rt("emulator", rt)
     drive = _bus(DRIVE, [(j << 5) | TORQUE for j in range(N_JOINTS)], fd=False)
     control = _bus(CONTROL, [])
     ready.release()
@@ -64,7 +75,8 @@ def _bare_emulator(cycles, ready, go, result):
     result.put(cycles / (time.perf_counter() - t0))
 
 
-def _bare_servo(j, cycles, ready, go):
+def _bare_servo(j, cycles, ready, go, rt):
+    _rt("servo", rt)
     drive = _bus(DRIVE, [(j << 5) | ENC], fd=False)
     control = _bus(CONTROL, [ACC + j])
     ready.release()
@@ -78,7 +90,8 @@ def _bare_servo(j, cycles, ready, go):
         control.send(_msg(JS + j, 20))
 
 
-def _bare_controller(cycles, ready, go):
+def _bare_controller(cycles, ready, go, rt):
+    _rt("controller", rt)
     control = _bus(CONTROL, [JS + j for j in range(N_JOINTS)])
     ready.release()
     go.wait()
@@ -91,25 +104,28 @@ def _bare_controller(cycles, ready, go):
         control.send(_msg(MON, 64))
 
 
-def _bare_recorder(stop, ready):
+def _bare_recorder(stop, ready, rt):
+    """Receive-only, scheduled and polling as the bench's recorder does."""
+    from hil.recorder import BATCH_S
+
+    if not rt:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     buses = [_bus(CONTROL), _bus(DRIVE, fd=False)]
     ready.release()
-    import select
-
     while not stop.is_set():
-        r, _, _ = select.select(buses, [], [], 0.05)
-        for b in r:
+        for b in buses:
             while b.recv(0.0) is not None:
                 pass
+        time.sleep(BATCH_S)
 
 
-def bare_chain(cycles: int) -> float:
+def bare_chain(cycles: int, rt: bool) -> float:
     ctx = mp.get_context("fork")
     ready, go, stop, result = ctx.Semaphore(0), ctx.Event(), ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=_bare_recorder, args=(stop, ready))]
-    procs.append(ctx.Process(target=_bare_emulator, args=(cycles, ready, go, result)))
-    procs += [ctx.Process(target=_bare_servo, args=(j, cycles, ready, go)) for j in range(N_JOINTS)]
-    procs.append(ctx.Process(target=_bare_controller, args=(cycles, ready, go)))
+    procs = [ctx.Process(target=_bare_recorder, args=(stop, ready, rt))]
+    procs.append(ctx.Process(target=_bare_emulator, args=(cycles, ready, go, result, rt)))
+    procs += [ctx.Process(target=_bare_servo, args=(j, cycles, ready, go, rt)) for j in range(N_JOINTS)]
+    procs.append(ctx.Process(target=_bare_controller, args=(cycles, ready, go, rt)))
     try:
         for p in procs:
             p.start()
@@ -127,9 +143,10 @@ def bare_chain(cycles: int) -> float:
                 p.join()
 
 
-def bench_run(duration: float, out: Path) -> float:
+def bench_run(duration: float, out: Path, rt: bool) -> float:
     r = subprocess.run([sys.executable, "-m", "hil.cli", "up", "paper-fig15", "--lockstep", "--bus", "udp",
-                        "--duration", str(duration), "--out", str(out)], capture_output=True, text=True)
+                        "--duration", str(duration), "--out", str(out), *(["--rt"] if rt else [])],
+                       capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"bench run failed: {r.stderr.strip()}")
     path = Path(r.stdout.strip().splitlines()[-1])
@@ -144,6 +161,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds per bench run")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--rt", action="store_true", help="bench with --rt, bare chain with the same scheduling")
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if not a.in_netns and os.geteuid() == 0 and subprocess.run(
@@ -154,12 +172,12 @@ def main() -> None:
     bench, bare = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(a.repeat):
-            bench.append(bench_run(a.duration, Path(tmp) / str(i)))
-            bare.append(bare_chain(cycles))
+            bench.append(bench_run(a.duration, Path(tmp) / str(i), a.rt))
+            bare.append(bare_chain(cycles, a.rt))
             print(f"run {i + 1}: bench {bench[-1]:7.0f} cycles/s   bare chain {bare[-1]:7.0f} cycles/s",
                   flush=True)
     b, c = max(bench), max(bare)
-    print(json.dumps({"joints": N_JOINTS, "cycles_per_run": cycles, "bench_cycles_per_s": round(b),
+    print(json.dumps({"joints": N_JOINTS, "rt": a.rt, "cycles_per_run": cycles, "bench_cycles_per_s": round(b),
                       "bare_chain_cycles_per_s": round(c), "ratio_to_realtime": round(b / 1000, 3),
                       "ratio_to_bare_chain": round(b / c, 3), "all_bench": [round(x) for x in bench],
                       "all_bare": [round(x) for x in bare]}, indent=2))

@@ -66,12 +66,13 @@ class Controller:
             if self.space == "joint":
                 self.joint_table = self._offline_ik(cfg.cycles + 1)
 
+    def _damping(self, sigma: float) -> float:
+        """0 (the plain inverse) away from a singularity, rising smoothly to lam_max at it."""
+        return 0.0 if sigma >= self.eps else self.lam_max * float(np.sqrt(1.0 - (sigma / self.eps) ** 2))
+
     def _inverse(self, J: np.ndarray) -> tuple[np.ndarray, float, bool]:
-        sigma = float(np.linalg.svd(J, compute_uv=False)[-1])
-        if sigma >= self.eps:
-            return np.linalg.pinv(J), 0.0, False
-        lam = self.lam_max * np.sqrt(1.0 - (sigma / self.eps) ** 2)
-        return dls(J, lam)[0], lam, True
+        Jinv, lam, _ = dls(J, self._damping)
+        return Jinv, lam, lam > 0.0
 
     def _offline_ik(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """q_cmd, q_dot_cmd, q_ddot_cmd per cycle from the task path (eq. 13-15)."""

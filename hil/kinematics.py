@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from typing import Callable
+
 import numpy as np
 import pinocchio as pin
 
@@ -72,8 +74,11 @@ class Kinematics:
         raise ValueError(f"IK did not converge to {x.tolist()} (residual {np.linalg.norm(e):.2e} m)")
 
 
-def dls(J: np.ndarray, lam: float) -> tuple[np.ndarray, float]:
-    """Damped least-squares inverse J^T (J J^T + lam^2 I)^-1 and the smallest singular value."""
-    sigma_min = float(np.linalg.svd(J, compute_uv=False)[-1])
-    JJt = J @ J.T + (lam * lam) * np.eye(J.shape[0])
-    return J.T @ np.linalg.inv(JJt), sigma_min
+def dls(J: np.ndarray, lam: float | Callable[[float], float]) -> tuple[np.ndarray, float, float]:
+    """Damped least-squares inverse J^T (J J^T + lam^2 I)^-1, the damping used and the
+    smallest singular value, from one SVD: V diag(s / (s^2 + lam^2)) U^T, the pseudo-inverse
+    at lam = 0. `lam` may be a function of the smallest singular value (chosen from it)."""
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    sigma_min = float(s[-1])
+    lam = lam(sigma_min) if callable(lam) else lam
+    return (Vt.T * (s / (s * s + lam * lam))) @ U.T, lam, sigma_min

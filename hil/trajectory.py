@@ -7,6 +7,8 @@ and acceleration of the command at time t; the path holds its last point afterwa
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from hil.config import CircleSegment, JointPTP, LineSegment, TaskPath
@@ -62,12 +64,6 @@ class JointTrajectory(_Piecewise):
             self.dwell(spec.dwell_s)
 
 
-def _rot(axis: np.ndarray, th: float) -> np.ndarray:
-    k = axis / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
-
-
 class TaskTrajectory(_Piecewise):
     def __init__(self, spec: TaskPath, x0: np.ndarray):
         super().__init__(x0)
@@ -82,11 +78,17 @@ class TaskTrajectory(_Piecewise):
                 k = np.asarray(seg.axis, dtype=float)
                 k = k / np.linalg.norm(k)
                 r0 = p0 - c
+                # Rodrigues: r(th) = a + b cos th + e sin th, with a the axial part of r0, b its
+                # radial part and e = k x r0; then k x r = e cos th - b sin th, and with
+                # w = th_dot k, v = w x r and acc = th_ddot k x r + w x (w x r) in closed form
+                a = k * (k @ r0)
+                b, e = r0 - a, np.cross(k, r0)
                 ang = seg.angle_rad
 
-                def circle(s, sd, sdd, c=c, k=k, r0=r0, ang=ang):
-                    r = _rot(k, s * ang) @ r0
-                    w, al = k * (sd * ang), k * (sdd * ang)
-                    return c + r, np.cross(w, r), np.cross(al, r) + np.cross(w, np.cross(w, r))
+                def circle(s, sd, sdd, c=c, a=a, b=b, e=e, ang=ang):
+                    th, w, al = s * ang, sd * ang, sdd * ang
+                    cs, sn = math.cos(th), math.sin(th)
+                    kxr = e * cs - b * sn
+                    return c + a + b * cs + e * sn, w * kxr, al * kxr - (w * w) * (b * cs + e * sn)
 
                 self.add(seg.duration_s, circle)
