@@ -302,8 +302,8 @@ class RecorderNode(Node):
         # (SCHED_IDLE; nice 19 where that is refused). It is off the critical path, the
         # kernel buffers (16 MiB a bus) absorb its lag, lockstep backpressure bounds it, and a
         # kernel drop would still be counted (SO_RXQ_OVFL) and reported. With --rt the loop's
-        # SCHED_FIFO nodes preempt it anyway, and SCHED_IDLE would let any other busy process
-        # on the machine starve it: it stays a normal process then.
+        # SCHED_FIFO nodes preempt it anyway, and it gets the lowest realtime priority instead
+        # (hil.rt), so no other busy process on the machine can starve it.
         if not self.rt:
             try:
                 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))

@@ -11,7 +11,9 @@ import ctypes
 import ctypes.util
 import os
 
-PRIORITY = {"emulator": 80, "servo": 70, "controller": 60}
+# The recorder is the lowest realtime priority: below every loop node, above everything
+# else on the machine, so a busy machine cannot starve the log while the loop runs.
+PRIORITY = {"emulator": 80, "servo": 70, "controller": 60, "recorder": 1}
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
