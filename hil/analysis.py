@@ -9,10 +9,11 @@ E2E counters and CRCs are checked on every control frame.
 from __future__ import annotations
 
 import json
+import os
 import struct
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -44,14 +45,46 @@ class Log:
     truncated: str = ""
 
 
-def _frames_from_packed(chunks: list[bytes]) -> dict[int, Frames]:
-    """One bus's `hil-packed-v2` messages into per-id arrays: views and one concatenate per id."""
-    parts: dict[int, list] = {}
-    for buf in chunks:
+def _frames_from_packed(messages: list[tuple[str, memoryview]]) -> dict[str, dict[int, Frames]]:
+    """The `hil-packed-v2` messages of all buses, (bus, payload) in log order, into per-id arrays:
+    each allocated once, at its full size, and filled message by message, the payloads (views
+    into the decompressed chunks) let go as they are copied. Empties `messages`."""
+    out, blocks, sizes = _packed_blocks(messages)
+    ts = {k: np.empty(n, np.int64) for k, (n, _w, _f) in sizes.items()}
+    # zeros: a block narrower than its id's widest is padded with zero bytes
+    datas = {k: np.zeros((n, w), np.uint8) for k, (n, w, _f) in sizes.items()}
+    filled = dict.fromkeys(sizes, 0)
+    for i in range(len(blocks)):
+        for k, t, data in blocks[i]:
+            a = filled[k]
+            ts[k][a:a + len(t)] = t
+            datas[k][a:a + len(t), :data.shape[1]] = data
+            filled[k] = a + len(t)
+        blocks[i] = None  # its views go: a chunk is freed once all its messages are copied
+    for (bus, fid), (_n, _w, f) in sizes.items():
+        t, data = ts.pop((bus, fid)), datas.pop((bus, fid))
+        if len(t) > 1 and np.any(t[1:] < t[:-1]):  # batches of one id are in order; be safe anyway
+            order = np.argsort(t, kind="stable")
+            t, data = t[order], data[order]
+        out[bus][fid] = Frames(t, data, bool(f & 2), bool(f & 1))
+    return out
+
+
+def _packed_blocks(messages: list[tuple[str, memoryview]]) -> tuple[dict, list[list], dict]:
+    """The blocks of each packed message, ((bus, id), t view, data view), and per (bus, id) the
+    frames, widest payload and first block's flags; `messages` is emptied (the views hold the
+    chunks)."""
+    out: dict[str, dict[int, Frames]] = {}
+    blocks: list[list] = []
+    sizes: dict[tuple[str, int], list] = {}
+    for i, (bus, buf) in enumerate(messages):
+        messages[i] = None
+        out.setdefault(bus, {})
         if buf[:4] != b"HPK2":
             raise HilError("unknown /hil/packed layout (expected hil-packed-v2)")
         (nblocks,) = struct.unpack_from("<I", buf, 4)
         o = 8
+        mine = []
         for _ in range(nblocks):
             fid, flags, length, n = struct.unpack_from("<IBBI", buf, o)
             o += 10
@@ -59,50 +92,124 @@ def _frames_from_packed(chunks: list[bytes]) -> dict[int, Frames]:
             o += 8 * n
             data = np.frombuffer(buf, "u1", n * length, o).reshape(n, length)
             o += n * length
-            parts.setdefault(fid, []).append((t, data, flags))
-    out: dict[int, Frames] = {}
-    for fid, blocks in parts.items():
-        width = max(d.shape[1] for _, d, _ in blocks)
-        datas = [d if d.shape[1] == width else np.pad(d, ((0, 0), (0, width - d.shape[1]))) for _, d, _ in blocks]
-        t = np.concatenate([b[0] for b in blocks])
-        data = np.concatenate(datas)
-        if len(t) > 1 and np.any(np.diff(t) < 0):  # batches of one id are in order; be safe anyway
-            order = np.argsort(t, kind="stable")
-            t, data = t[order], data[order]
-        f = blocks[0][2]
-        out[fid] = Frames(t, data, bool(f & 2), bool(f & 1))
-    return out
+            mine.append(((bus, fid), t, data))
+            size = sizes.setdefault((bus, fid), [0, length, flags])
+            size[0] += n
+            size[1] = max(size[1], length)
+        blocks.append(mine)
+    messages.clear()
+    return out, blocks, sizes
 
 
 def _indexed_messages(fh, summary, topics: list[str], progress=None):
     """(topic, log_time, data) of the messages on `topics`, found through the chunk and
     message indexes: only those records are parsed, not the whole chunk (the mcap library's
-    `iter_messages` parses every record of every chunk it opens). Uses the library's own
-    record readers and decompression."""
+    `iter_messages` parses every record of every chunk it opens). Chunks and indexes are read
+    with the library's own readers and decompression; `data` is a memoryview into the
+    decompressed chunk (no copy)."""
     import io
 
-    from mcap.records import Chunk, Message, MessageIndex
+    from mcap.records import Chunk, MessageIndex
     from mcap.stream_reader import ReadDataStream, get_chunk_data_stream
 
     ids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics}
     size = fh.seek(0, io.SEEK_END)
-    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-        mine = {cid: off for cid, off in ci.message_index_offsets.items() if cid in ids}
-        if not mine:
-            continue
+    todo = [ci for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+            if any(cid in ids for cid in ci.message_index_offsets)]
+    if hasattr(os, "posix_fadvise"):
+        # ask the kernel for exactly these chunks and their indexes up front: a disk reads
+        # them while the first ones are decompressed, and nothing else (readahead would)
+        os.posix_fadvise(fh.fileno(), 0, 0, os.POSIX_FADV_RANDOM)
+        for ci in todo:
+            os.posix_fadvise(fh.fileno(), ci.chunk_start_offset, ci.chunk_length + ci.message_index_length,
+                             os.POSIX_FADV_WILLNEED)
+    for ci in todo:
+        fh.seek(ci.chunk_start_offset + 1 + 8)  # opcode and record length
+        chunk = Chunk.read(ReadDataStream(fh))
         offsets = []
-        for cid, off in mine.items():
-            fh.seek(off + 1 + 8)  # opcode and record length
-            offsets += [o for _t, o in MessageIndex.read(ReadDataStream(fh)).records]
-        fh.seek(ci.chunk_start_offset + 1 + 8)
-        data_stream, _n = get_chunk_data_stream(Chunk.read(ReadDataStream(fh)))
-        buf = data_stream._stream.getbuffer()
+        for cid, off in ci.message_index_offsets.items():  # the indexes follow the chunk
+            if cid in ids:
+                fh.seek(off + 1 + 8)
+                offsets += [o for _t, o in MessageIndex.read(ReadDataStream(fh)).records]
+        data_stream, _n = get_chunk_data_stream(chunk)
+        buf = memoryview(data_stream._stream.getvalue())  # the decompressed bytes themselves
         for o in sorted(offsets):
-            length = int.from_bytes(buf[o + 1:o + 9], "little")
-            msg = Message.read(ReadDataStream(io.BytesIO(buf[o + 9:o + 9 + length])), length)
-            yield ids[msg.channel_id], msg.log_time, msg.data
+            # a Message record, read in place (MCAP spec): opcode, u64 record length, u16
+            # channel id, u32 sequence, u64 log time, u64 publish time, then the data
+            length, channel_id, _seq, log_time = struct.unpack_from("<QHIQ", buf, o + 1)
+            yield ids[channel_id], log_time, buf[o + 31:o + 9 + length]
         if progress is not None:
             progress(ci.chunk_start_offset, size)
+
+
+def _summary(fh):
+    """The summary section of an MCAP file (mcap's `Summary`), or None when it has none. Read as
+    the library's `SeekingReader.get_summary` does, with its record readers, but in one read and
+    with the chunk indexes (thousands in a long log) unpacked by struct, not field by field.
+    Raises as the library does on a file without a valid footer (one cut short)."""
+    import io
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.reader import FOOTER_SIZE, MAGIC_SIZE
+    from mcap.records import AttachmentIndex, Channel, ChunkIndex, Footer, MetadataIndex, Schema, Statistics
+    from mcap.stream_reader import StreamReader, read_magic
+    from mcap.summary import Summary
+
+    fh.seek(0)
+    read_magic(ReadDataStream(fh))
+    end = fh.seek(-(FOOTER_SIZE + MAGIC_SIZE), io.SEEK_END)
+    footer = next(StreamReader(fh, skip_magic=True).records)
+    if not isinstance(footer, Footer):
+        raise HilError("no MCAP footer")
+    if footer.summary_start == 0:
+        return None
+    fh.seek(footer.summary_start)
+    buf = fh.read(end - footer.summary_start)
+    summary = Summary()
+    readers = {Opcode.CHANNEL: Channel, Opcode.SCHEMA: Schema, Opcode.STATISTICS: Statistics,
+               Opcode.ATTACHMENT_INDEX: AttachmentIndex, Opcode.METADATA_INDEX: MetadataIndex}
+    o = 0
+    while o < len(buf):
+        opcode, length = buf[o], int.from_bytes(buf[o + 1:o + 9], "little")
+        o += 9
+        if opcode == Opcode.CHUNK_INDEX:
+            # message start and end time, chunk start offset and length, then the channel ->
+            # message index offset map (u32 byte length, u16 + u64 entries), the message index
+            # length, the compression (u32 length + string), compressed and uncompressed size
+            t0, t1, start, chunk_len, n = struct.unpack_from("<QQQQI", buf, o)
+            p = o + 36
+            offsets = dict(struct.iter_unpack("<HQ", buf[p:p + n]))
+            index_len, n_comp = struct.unpack_from("<QI", buf, p + n)
+            p += n + 12
+            comp_size, raw_size = struct.unpack_from("<QQ", buf, p + n_comp)
+            summary.chunk_indexes.append(ChunkIndex(
+                message_start_time=t0, message_end_time=t1, chunk_start_offset=start, chunk_length=chunk_len,
+                message_index_offsets=offsets, message_index_length=index_len,
+                compression=buf[p:p + n_comp].decode(), compressed_size=comp_size,
+                uncompressed_size=raw_size))
+        elif opcode in readers:
+            rec = readers[opcode].read(ReadDataStream(io.BytesIO(buf[o:o + length])))
+            if isinstance(rec, Channel):
+                summary.channels[rec.id] = rec
+            elif isinstance(rec, Schema):
+                summary.schemas[rec.id] = rec
+            elif isinstance(rec, Statistics):
+                summary.statistics = rec
+            elif isinstance(rec, AttachmentIndex):
+                summary.attachment_indexes.append(rec)
+            else:
+                summary.metadata_indexes.append(rec)
+        o += length
+    return summary
+
+
+def _indexed_record(fh, offset: int):
+    """The record at `offset` (an attachment or metadata index's), read by the library."""
+    from mcap.stream_reader import StreamReader
+
+    fh.seek(offset)
+    return next(StreamReader(fh, skip_magic=True).records)
 
 
 def load(path: Path, progress: Callable[[int, int], None] | None = None) -> Log:
@@ -110,15 +217,12 @@ def load(path: Path, progress: Callable[[int, int], None] | None = None) -> Log:
     `/hil/packed/<bus>` channels (numpy, no per-frame JSON) and the events. A log cut short
     (the recorder was killed, so there is no index) is streamed once, record by record, from
     the raw `/can/<bus>` channels up to its last complete chunk, with a warning."""
-    from mcap.reader import make_reader
-
     if not path.is_file():
         raise HilError(f"{path}: no such file")
     size = path.stat().st_size
     with open(path, "rb") as fh:
         try:
-            reader = make_reader(fh)
-            summary = reader.get_summary()
+            summary = _summary(fh)
         except Exception:
             summary = None
         if summary is None or not summary.chunk_indexes:
@@ -129,31 +233,32 @@ def load(path: Path, progress: Callable[[int, int], None] | None = None) -> Log:
         packed = sorted(c.topic for c in summary.channels.values()
                         if c.topic.startswith("/hil/packed/") and c.message_encoding == "hil-packed-v2")
         meta, stats, att = {}, {}, {}
-        for m in reader.iter_metadata():
+        for mi in summary.metadata_indexes:
+            m = _indexed_record(fh, mi.offset)
             if m.name == "hil.run":
                 meta = dict(m.metadata)
             elif m.name == "hil.stats":
                 stats = {k: json.loads(v) for k, v in m.metadata.items()}
-        for a in reader.iter_attachments():
+        for ai in summary.attachment_indexes:
+            a = _indexed_record(fh, ai.offset)
             att[a.name] = bytes(a.data)
         if not meta:
             raise HilError(f"{path}: not a bench log (no hil.run metadata)")
         events: list[dict] = []
-        chunks: dict[str, list[bytes]] = {}
+        packed_msgs: list[tuple[str, memoryview]] = []
         raw: dict[str, dict[int, list]] = {}
         want = ["/hil/events", *(packed or [t for t in topics if t.startswith("/can/")])]
         for topic, log_time, data in _indexed_messages(fh, summary, want, progress):
             if topic == "/hil/events":
-                events.append({"t": log_time, **json.loads(data)})
+                events.append({"t": log_time, **json.loads(bytes(data))})
             elif packed:
-                chunks.setdefault(topic.rsplit("/", 1)[1], []).append(bytes(data))
+                packed_msgs.append((topic.rsplit("/", 1)[1], data))  # a view into its chunk
             else:
-                _add_raw(raw, topic, log_time, data)
+                _add_raw(raw, topic, log_time, bytes(data))
     events.sort(key=lambda e: e["t"])
     log = Log(path, meta, stats, att, events)
     if packed:
-        for bus, parts in chunks.items():
-            log.buses[bus] = _frames_from_packed(parts)
+        log.buses = _frames_from_packed(packed_msgs)
     else:
         log.buses = _frames_from_rows(raw)
     return log
@@ -245,16 +350,22 @@ def paired_cycles(*cycles: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
             common = np.intersect1d(common, uk, assume_unique=True)
     idx = []
     for uk, first in firsts:
-        idx.append(first[common - uk[0]] if _is_range(uk) else first[np.searchsorted(uk, common)])
+        at = common - uk[0] if _is_range(uk) else np.searchsorted(uk, common)
+        idx.append(at if first is None else first[at])
     return common, idx
 
 
-def first_of_each(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def first_of_each(k: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """np.unique(k, return_index=True), without its sort when k is strictly increasing (a stream
-    with no duplicated or reordered frame: nearly always)."""
-    if len(k) < 2 or bool(np.all(k[1:] > k[:-1])):
-        return k, np.arange(len(k))
+    with no duplicated or reordered frame: nearly always); the index is then None (k itself)."""
+    if _increasing(k):
+        return k, None
     return np.unique(k, return_index=True)
+
+
+def _increasing(k: np.ndarray) -> bool:
+    """Strictly increasing."""
+    return len(k) < 2 or bool(np.all(k[1:] > k[:-1]))
 
 
 def _is_range(u: np.ndarray) -> bool:
@@ -273,11 +384,12 @@ def group_slot(db, base: str, j: int, first: str) -> tuple[str, int] | None:
     return f"{base}_G{g}", i
 
 
-def slot_signals(sig: dict, i: int) -> dict:
-    """One slot's signals of a grouped message, suffixes removed, with the frame's Counter."""
-    out = {k[: -len(f"_{i}")]: v for k, v in sig.items() if k.endswith(f"_{i}")}
-    out["Counter"] = sig["Counter"]
-    return out
+def slot_signals(sig: Signals, i: int) -> Signals:
+    """One slot's signals of a grouped message, suffixes removed, with the frame's Counter (a
+    view of `sig`: the two share what is decoded)."""
+    names = {k[: -len(f"_{i}")]: k for k in sig if k.endswith(f"_{i}")}
+    names["Counter"] = "Counter"
+    return sig.renamed(names)
 
 
 def decode_signal(frames: Frames, sig) -> np.ndarray:
@@ -289,9 +401,10 @@ def decode_signal(frames: Frames, sig) -> np.ndarray:
                (32, False): "<u4", (32, True): "<i4"}
     code = ("<f4" if sig.length == 32 else "<f8") if sig.is_float else aligned.get((sig.length, sig.is_signed))
     if code and sig.start % 8 == 0 and b0 + sig.length // 8 <= frames.data.shape[1]:
-        # byte-aligned: view the column bytes as the integer (or float) type directly
-        col = np.ascontiguousarray(frames.data[:, b0:b0 + sig.length // 8]).view(code)[:, 0]
-        return col.astype(float) * sig.scale + sig.offset
+        # byte-aligned: read the column bytes in place as the integer (or float) type
+        v = np.multiply(_field(frames.data, b0, code), sig.scale, dtype=float)  # as astype(float) * scale
+        v += sig.offset
+        return v
     if not sig.is_float and sig.start // 8 == (sig.start + sig.length - 1) // 8 and not sig.is_signed:
         # a flag within one byte
         return ((frames.data[:, b0] >> (sig.start % 8)) & ((1 << sig.length) - 1)).astype(float) * sig.scale \
@@ -312,8 +425,55 @@ def decode_signal(frames: Frames, sig) -> np.ndarray:
     return v * sig.scale + sig.offset
 
 
-def decode_all(frames: Frames, msg) -> dict[str, np.ndarray]:
-    return {s.name: decode_signal(frames, s) for s in msg.signals}
+def _field(data: np.ndarray, offset: int, code: str) -> np.ndarray:
+    """The bytes at `offset` of every row of `data` (n, width) as one `code` value each: a strided
+    view, not a copy of the column."""
+    if data.strides[-1] != 1:
+        data = np.ascontiguousarray(data)
+    dt = np.dtype({"names": ["v"], "formats": [code], "offsets": [offset], "itemsize": data.shape[1]})
+    return data.view(dt)[:, 0]["v"]
+
+
+class Signals(Mapping):
+    """A message's signals over its frames, by name, each decoded on first use and then kept: the
+    figures read a few signals of each message, several times over."""
+
+    def __init__(self, frames: Frames, signals: dict, _decoded: dict | None = None):
+        self.frames = frames
+        self._sigs = signals
+        self._decoded = {} if _decoded is None else _decoded  # by DBC name; shared by `renamed` views
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        sig = self._sigs[name]
+        if sig.name not in self._decoded:
+            self._decoded[sig.name] = decode_signal(self.frames, sig)
+        return self._decoded[sig.name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._sigs
+
+    def __iter__(self):
+        return iter(self._sigs)
+
+    def __len__(self) -> int:
+        return len(self._sigs)
+
+    def renamed(self, names: dict[str, str]) -> Signals:
+        """A view with signal `names[k]` under the name k."""
+        return Signals(self.frames, {k: self._sigs[v] for k, v in names.items()}, self._decoded)
+
+    @property
+    def cycle(self) -> np.ndarray:
+        """The frames' E2E counters unwrapped to cycle numbers (`unwrap`), computed once."""
+        key = ("unwrap", self._sigs["Counter"].name)  # a tuple: never a signal's name
+        if key not in self._decoded:
+            self._decoded[key] = unwrap(self["Counter"])
+        return self._decoded[key]
+
+
+def decode_all(frames: Frames, msg) -> Signals:
+    """Every signal of `msg` over `frames` (each decoded when first read)."""
+    return Signals(frames, {s.name: s for s in msg.signals})
 
 
 def _crc8_table() -> np.ndarray:
@@ -326,16 +486,29 @@ def _crc8_table() -> np.ndarray:
 
 
 _CRC_T = _crc8_table()
+# two bytes a lookup: for state s and bytes b0, b1 (the little-endian u16 w = b0 | b1 << 8),
+# T[T[s ^ b0] ^ b1] = T2[w ^ s]; u16, the state's type, so that `np.take` writes it in place
+_CRC_T2 = _CRC_T[_CRC_T[np.arange(65536) & 0xFF] ^ (np.arange(65536) >> 8)].astype(np.uint16)
+_CRC_ROWS = 65536  # rows a block: the state and index arrays stay in cache over the columns
 
 
 def crc_ok(frames: Frames, frame_id: int, crc_byte: int) -> np.ndarray:
-    """The E2E CRC of every frame of one id, checked column by column (vectorized)."""
-    crc = np.full(len(frames.t), 0xFF, dtype=np.uint8)
-    for b in frame_id.to_bytes(4, "little"):
-        crc = _CRC_T[crc ^ b]
-    for col in range(crc_byte):
-        crc = _CRC_T[crc ^ frames.data[:, col]]
-    return (crc ^ 0xFF) == frames.data[:, crc_byte]
+    """The E2E CRC of every frame of one id, checked two columns a step (vectorized)."""
+    s0 = 0xFF
+    for b in frame_id.to_bytes(4, "little"):  # the same for every frame
+        s0 = int(_CRC_T[s0 ^ b])
+    out = np.empty(len(frames.data), bool)
+    for r in range(0, len(frames.data), _CRC_ROWS):
+        d = frames.data[r:r + _CRC_ROWS]
+        crc = np.full(len(d), s0, np.uint16)
+        idx = np.empty(len(d), np.uint16)
+        for col in range(0, crc_byte - 1, 2):
+            np.bitwise_xor(_field(d, col, "<u2"), crc, out=idx)
+            np.take(_CRC_T2, idx, out=crc)
+        if crc_byte % 2:
+            crc = _CRC_T[crc ^ d[:, crc_byte - 1]]
+        out[r:r + _CRC_ROWS] = (crc ^ 0xFF) == d[:, crc_byte]
+    return out
 
 
 # ---------------------------------------------------------- integrity
@@ -347,10 +520,16 @@ def counter_check(counter: np.ndarray) -> dict[str, int]:
     nothing lost. Lost: sequence numbers between the first and the highest that never came.
     Duplicated: a sequence number seen before. Out of order: a new sequence number below the
     highest seen before it."""
-    if len(counter) < 2:
+    return sequence_check(unwrap(counter))
+
+
+def sequence_check(s: np.ndarray) -> dict[str, int]:
+    """`counter_check` of already unwrapped counters."""
+    if len(s) < 2:
         return {"lost": 0, "duplicated": 0, "out_of_order": 0}
-    s = unwrap(counter)
-    _, first = first_of_each(s)
+    if _increasing(s):  # nothing duplicated or out of order
+        return {"lost": int(s[-1] - s[0] + 1 - len(s)), "duplicated": 0, "out_of_order": 0}
+    _, first = np.unique(s, return_index=True)
     is_first = np.zeros(len(s), bool)
     is_first[first] = True
     prev_max = np.concatenate([[s[0]], np.maximum.accumulate(s)[:-1]])
@@ -361,18 +540,20 @@ def counter_check(counter: np.ndarray) -> dict[str, int]:
 
 def unwrap(counter: np.ndarray) -> np.ndarray:
     """Cycle index from an 8-bit counter (steps of 1..128 forward)."""
-    c = counter.astype(np.int64)
-    if len(c) == 0:
-        return c
-    out = np.empty(len(c), np.int64)
-    out[0] = c[0]
-    # each step mod 256 into -127..128, in one pass: (d + 127) & 255 is (d + 127) mod 256
-    d = np.diff(c)
+    out = np.empty(len(counter), np.int64)
+    if len(out) == 0:
+        return out
+    c0 = int(counter[0])
+    # the steps, as integers, straight into the output (no integer copy of the counter first),
+    # each mod 256 into -127..128: (d + 127) & 255 is (d + 127) mod 256; then summed in place
+    d = out[1:]
+    np.subtract(counter[1:], counter[:-1], out=d, dtype=np.int64, casting="unsafe")
     d += 127
     d &= 255
     d -= 127
-    np.cumsum(d, out=out[1:])
-    out[1:] += c[0]
+    np.cumsum(d, out=d)
+    d += c0
+    out[0] = c0
     return out
 
 
@@ -633,7 +814,13 @@ def frame_bits_exact(frame_id: int, data: np.ndarray, is_fd: bool, is_ext: bool,
     stuffing: `frame_bits` without stuffing plus the frame's own stuff bits."""
     nb = np.asarray(data).shape[1]
     arb_s, data_s = stuff_bits_exact(frame_id, data, is_fd, is_ext)
-    base = frame_bits(nb, is_fd, is_ext, nominal, data_rate, stuffing="none")
+    return _with_stuff_bits(nb, is_fd, is_ext, nominal, data_rate, arb_s, data_s)
+
+
+def _with_stuff_bits(n_bytes: int, is_fd: bool, is_ext: bool, nominal: int, data_rate: int | None,
+                     arb_s: np.ndarray, data_s: np.ndarray) -> np.ndarray:
+    """`frame_bits` without stuffing plus the given stuff bits (nominal-phase, data-phase)."""
+    base = frame_bits(n_bytes, is_fd, is_ext, nominal, data_rate, stuffing="none")
     return base + arb_s + data_s * (nominal / (data_rate or nominal) if is_fd else 1.0)
 
 
@@ -648,9 +835,15 @@ def cycle_time_violations(t: np.ndarray, cycle_ms: float, lockstep: bool, t_samp
     if not cycle_ms:
         return 0
     if lockstep and (cycle is not None or len(t_sample)):
-        k = np.sort(cycle) if cycle is not None else np.searchsorted(t_sample, np.sort(t), side="right") - 1
+        k = _sort(cycle) if cycle is not None else np.searchsorted(t_sample, _sort(t), side="right") - 1
         return int(np.sum(np.diff(k) > cycle_ms * 1e-3 / period_s + 1e-9)) if len(k) > 1 else 0
-    return int(np.sum(np.diff(np.sort(t)) > 1.5 * cycle_ms * 1e6)) if len(t) > 1 else 0
+    return int(np.sum(np.diff(_sort(t)) > 1.5 * cycle_ms * 1e6)) if len(t) > 1 else 0
+
+
+def _sort(x: np.ndarray) -> np.ndarray:
+    """np.sort(x), without the sort when x is already in order (receive times and cycles nearly
+    always are)."""
+    return x if len(x) < 2 or bool(np.all(x[1:] >= x[:-1])) else np.sort(x)
 
 
 # ---------------------------------------------------------- DOB against G(s)
@@ -668,12 +861,18 @@ def first_order(u: np.ndarray, a: float, y0: float) -> np.ndarray:
     Z = Z.reshape(nb, B)
     i = np.arange(B)
     L = np.where(i[:, None] >= i[None, :], a ** np.maximum(i[:, None] - i[None, :], 0), 0.0)
-    local = Z @ L.T
+    local = np.empty((nb, B))
+    # in products of 32 to 63 rows (the last takes the rest): OpenBLAS computes these on this
+    # thread (a threaded call leaves its workers spinning on the other CPUs long after), and
+    # with the kernels of the whole product (not its small-matrix ones), so the same numbers
+    starts = range(0, 32 * max(1, nb // 32), 32)
+    for r, e in zip(starts, [*starts[1:], nb]):
+        np.matmul(Z[r:e], L.T, out=local[r:e])
     carry = np.empty(nb)
     c, aB = float(y0), a ** B
-    for b in range(nb):
+    for b, last in enumerate(local[:, -1].tolist()):  # Python floats: the same arithmetic, faster
         carry[b] = c
-        c = aB * c + local[b, -1]
+        c = aB * c + last
     y = local + carry[:, None] * a ** (i + 1)[None, :]
     return np.concatenate([[float(y0)], y.ravel()[: len(z)]])
 
@@ -717,9 +916,8 @@ def dob_vs_g(k_hat: np.ndarray, hat: np.ndarray, k_true: np.ndarray, true: np.nd
     if hi - lo < 8:
         return out
     grid = np.arange(lo, hi + 1)
-    oh, ot = np.argsort(k_hat, kind="stable"), np.argsort(k_true, kind="stable")
-    yh = np.interp(grid, k_hat[oh], hat[oh])
-    xt = np.interp(grid, k_true[ot], true[ot])
+    yh, has_hat = _on_grid(grid, k_hat, hat)
+    xt, has_true = _on_grid(grid, k_true, true)
     exp_cycles = 1.0 / (g * period) if g else None
     if np.std(xt) > 1e-4 and np.std(yh) > 1e-4:  # above the signals' 1e-5 Nm resolution
         max_lag = max(20, int(np.ceil(10 * exp_cycles))) if exp_cycles else 50
@@ -740,24 +938,38 @@ def dob_vs_g(k_hat: np.ndarray, hat: np.ndarray, k_true: np.ndarray, true: np.nd
         u[1:] = b0 * xt[1:] + b1 * xt[:-1]
         foh = first_order(u, a, yh[0])
         # compared on the cycles both streams really have (no interpolated samples)
-        real = np.isin(grid, k_hat) & np.isin(grid, k_true)
+        real = has_hat & has_true
         out["rms_error_vs_G_nm"] = float(np.sqrt(np.mean((yh - zoh)[real] ** 2)))
         out["rms_error_vs_G_foh_nm"] = float(np.sqrt(np.mean((yh - foh)[real] ** 2)))
     return out
 
 
-def _pct(x: np.ndarray, p: float) -> float:
-    return float(np.percentile(x, p)) if len(x) else 0.0
+def _median(x: np.ndarray) -> float:
+    """np.median of a non-empty integer array, from a sort: np.median's partition can take 50x
+    longer on periodic data (sample steps that repeat a pattern, as in a long log)."""
+    s = np.sort(x)
+    return float(np.mean(s[(len(s) - 1) // 2:len(s) // 2 + 1]))
+
+
+def _on_grid(grid: np.ndarray, k: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """v (one value per cycle k) on every cycle of `grid` (within k's range), interpolated where k
+    has none, and whether k has each."""
+    if len(k) > 1 and _increasing(k) and _is_range(k):
+        # every cycle once, in order: v itself (np.interp returns v exactly at its own points)
+        return v[grid[0] - k[0]:grid[-1] - k[0] + 1], np.ones(len(grid), bool)
+    o = np.argsort(k, kind="stable")
+    return np.interp(grid, k[o], v[o]), np.isin(grid, k)
 
 
 def _stats_ms(x_ns: np.ndarray, keys=("p50", "p99", "max")) -> dict[str, float]:
     if len(x_ns) == 0:
         return {k: 0.0 for k in keys}
     x = x_ns / 1e6
-    out = {}
-    for k in keys:
-        out[k] = float(np.mean(x)) if k == "mean" else float(np.max(x)) if k == "max" else _pct(x, float(k[1:]))
-    return out
+    pk = [k for k in keys if k not in ("mean", "max")]
+    # all percentiles from one partition of x (the same values as one np.percentile call each)
+    pct = dict(zip(pk, np.percentile(x, [float(k[1:]) for k in pk]))) if pk else {}
+    return {k: float(np.mean(x)) if k == "mean" else float(np.max(x)) if k == "max" else float(pct[k])
+            for k in keys}
 
 
 # ---------------------------------------------------------- the report
@@ -780,11 +992,17 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
     joints = json.loads(meta.get("joints", "[]"))
     bus_cfg = json.loads(meta.get("buses", "{}"))
 
-    def decoded(bus: str, name: str) -> tuple[Frames, dict] | None:
-        """`name`'s frames and decoded signals; frames that fail their E2E CRC are left out,
-        so a corrupt frame never reaches timing, deviation or the DOB figures. (Not cached:
-        holding every message's decoded arrays at once would cost memory in proportion to
-        the log.)"""
+    cache: dict[tuple[str, str], tuple[Frames, Signals] | None] = {}
+
+    def decoded(bus: str, name: str) -> tuple[Frames, Signals] | None:
+        """`name`'s frames and signals; frames that fail their E2E CRC are left out, so a corrupt
+        frame never reaches timing, deviation or the DOB figures. Kept per message: signals
+        are decoded when first read, so only those the figures use are held."""
+        if (bus, name) not in cache:
+            cache[bus, name] = _good_frames(bus, name)
+        return cache[bus, name]
+
+    def _good_frames(bus: str, name: str) -> tuple[Frames, Signals] | None:
         db = dbs.get(bus)
         try:
             m = db.get_message_by_name(name) if db is not None else None
@@ -802,15 +1020,16 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
     per_msg = {}
     totals = {"lost": 0, "duplicated": 0, "out_of_order": 0, "corrupt": 0}
     good: dict[int, np.ndarray] = {}
-    for fid, m in [(m.frame_id, m) for m in dbs["control"].messages] if "control" in dbs else []:
-        fr = log.buses.get("control", {}).get(fid)
+    for m in dbs["control"].messages if "control" in dbs else []:
+        fr = log.buses.get("control", {}).get(m.frame_id)
         if fr is None:
             continue
         sigs = {s.name: s for s in m.signals}
-        ok = crc_ok(fr, fid, sigs["CRC"].start // 8) if "CRC" in sigs else np.ones(len(fr.t), bool)
-        good[fid] = ok
-        cnt = decode_signal(fr, sigs["Counter"])[ok] if "Counter" in sigs else np.array([])
-        c = counter_check(cnt) if not m.name.startswith("NodeStatus") else \
+        ok = crc_ok(fr, m.frame_id, sigs["CRC"].start // 8) if "CRC" in sigs else np.ones(len(fr.t), bool)
+        good[m.frame_id] = ok
+        d = decoded("control", m.name)
+        seq = d[1].cycle if d is not None and "Counter" in sigs else np.array([], np.int64)
+        c = sequence_check(seq) if not m.name.startswith("NodeStatus") else \
             {"lost": 0, "duplicated": 0, "out_of_order": 0}
         c["corrupt"] = int(np.sum(~ok))
         # a frame that fails its CRC arrived: it is corrupt, not lost, though its counter
@@ -839,15 +1058,20 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
     wall = max((t_max - t_min) / 1e9, 1e-9)
     win_cycles = max(1, int(round(WINDOW_S / period)))
 
-    t_end = int(t_sample[-1] + np.median(np.diff(t_sample))) if cycles > 1 else t_max
+    t_end = int(t_sample[-1] + _median(np.diff(t_sample))) if cycles > 1 else t_max
 
-    def window_of(t: np.ndarray) -> np.ndarray:
-        """10 ms window of each frame; -1 for frames before the first or after the last cycle
-        (bring-up and shut-down traffic, paced by the wall clock, are not part of the load)."""
-        if cycles:
-            w = (np.searchsorted(t_sample, t, side="right") - 1) // win_cycles
-            return np.where(t > t_end, -1, w)
-        return ((t - t_min) / 1e9 / WINDOW_S).astype(int)
+    win_start = t_sample[::win_cycles]  # the first sample of each window
+
+    def windows(t: np.ndarray) -> np.ndarray:
+        """The 10 ms window of each frame in the load, in order: frames before the first or
+        after the last cycle (bring-up and shut-down traffic, paced by the wall clock) are not
+        part of it. A frame's window is that of the last sample before it."""
+        if not cycles:
+            return ((t - t_min) / 1e9 / WINDOW_S).astype(int)
+        # t is in order (`load` sorts each id's frames): find where each window starts in t,
+        # rather than each frame among the samples
+        bounds = np.append(np.searchsorted(t, win_start), np.searchsorted(t, t_end, side="right"))
+        return np.repeat(np.arange(len(win_start)), np.diff(bounds))
 
     # cycle times (the DBC's GenMsgCycleTime) of every message on both buses, over the run
     # (bring-up and shut-down are paced by the wall clock and have no cycle). In lockstep a
@@ -864,13 +1088,14 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
             fr = log.buses.get(bus, {}).get(m.frame_id)
             if not m.cycle_time or fr is None or not len(fr.t):
                 continue
-            ok = good.get(m.frame_id) if bus == "control" else None
-            t = fr.t[ok] if ok is not None else fr.t
-            t = t[(t >= t_sample[0]) & (t <= t_end)] if cycles else t
+            d = decoded(bus, m.name)  # without the frames that fail their CRC
+            t = d[0].t if d is not None else fr.t[:0]
+            if cycles:  # the frames from the first sample to t_end (t is in order, as `load` sorts it)
+                t = t[np.searchsorted(t, t_sample[0]):np.searchsorted(t, t_end, side="right")]
             k = None
-            counter = next((sg for sg in m.signals if sg.name == "Counter"), None)
-            if lockstep and ok is not None and counter is not None and not m.name.startswith("NodeStatus"):
-                k = unwrap(decode_signal(fr, counter)[ok])
+            has_counter = any(sg.name == "Counter" for sg in m.signals)
+            if lockstep and bus == "control" and has_counter and not m.name.startswith("NodeStatus"):
+                k = d[1].cycle if d is not None else np.array([], np.int64)
             v = cycle_time_violations(t, m.cycle_time, lockstep, t_sample, period, k)
             key = m.name if bus == "control" or m.name not in per_msg else f"{bus}_{m.name}"
             entry = per_msg.setdefault(key, {"frames": int(len(fr.t))})
@@ -896,11 +1121,12 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
             sample = fr.data[:STUFF_SAMPLE]
             arb_s, data_s = stuff_bits_exact(fid, sample, fr.is_fd, fr.is_ext)
             stuff = arb_s + data_s
-            exact = float(np.mean(frame_bits_exact(fid, sample, fr.is_fd, fr.is_ext, nominal, data_rate)))
-            idx = window_of(fr.t)
-            idx = idx[idx >= 0]  # bring-up frames before the first sample are not in the load
-            np.add.at(load_w, np.minimum(idx, n_win - 1), bits)
-            np.add.at(load_x, np.minimum(idx, n_win - 1), exact)
+            exact = float(np.mean(_with_stuff_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate,
+                                                   arb_s, data_s)))
+            idx = windows(fr.t)
+            w = np.minimum(idx, n_win - 1)
+            np.add.at(load_w, w, bits)
+            np.add.at(load_x, w, exact)
             bits_total += bits * len(idx)
             bits_total_x += exact * len(idx)
             nframes += len(fr.t)
@@ -941,7 +1167,7 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
         d = decoded("control", name)
         if d is None or not cycles:
             return out
-        k = unwrap(d[1]["Counter"])
+        k = d[1].cycle
         ok = (k >= 0) & (k < cycles)
         out[k[ok]] = d[0].t[ok]
         return out
@@ -981,7 +1207,7 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
         mon = joint_of_group("MonitorJoint", j, "QCmd")
         if js is None or mon is None:
             continue
-        common, (iq, im) = paired(js[1]["Counter"], mon[1]["Counter"])
+        common, (iq, im) = paired_cycles(js[1].cycle, mon[1].cycle)
         if not len(common):
             warnings.append(f"joint {name}: no cycle has both JointState and MonitorJoint; no deviation")
             continue
@@ -1005,10 +1231,10 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
         tr = joint_of_group("SimTruth", j, "QTrue")
         if js is None or tr is None:
             continue
-        common, (iq, it) = paired(js[1]["Counter"], tr[1]["Counter"])
+        common, (iq, it) = paired_cycles(js[1].cycle, tr[1].cycle)
         if not len(common):
             continue
-        kq, kt = unwrap(js[1]["Counter"]), unwrap(tr[1]["Counter"])
+        kq, kt = js[1].cycle, tr[1].cycle
         err = js[1]["TauDisHat"][iq] - tr[1]["TauDis"][it]
         dob[name] = {"rms_error_nm": float(np.sqrt(np.mean(err ** 2))),
                      "max_error_nm": float(np.max(np.abs(err))),
@@ -1076,7 +1302,7 @@ def _task_deviation(log: Log, task, decoded, joints: list[str], meta: dict) -> d
         cfg_tool = yaml.safe_load(log.attachments["config.yaml"])["robot"]["tool_frame"]
     fid = model.getFrameId(cfg_tool)
     js = [decoded("control", f"JointState_J{j}") for j in range(len(joints))]
-    _common, (it, *ij) = paired(task[1]["Counter"], *[x[1]["Counter"] for x in js])
+    _common, (it, *ij) = paired_cycles(task[1].cycle, *[x[1].cycle for x in js])
     Q = np.stack([x[1]["Q"][i] for x, i in zip(js, ij)], axis=1)
     Qd = np.stack([x[1]["Qd"][i] for x, i in zip(js, ij)], axis=1)
     X, V = tool_states(model, data, fid, Q, Qd)

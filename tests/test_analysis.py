@@ -421,6 +421,82 @@ def test_xcorr_lag_subsample():
     assert lag == pytest.approx(2.3, abs=0.01) and peak > 0.999 and not at_limit
 
 
+# ------------------------------------------------------------------ fast paths, against plain numpy
+def test_pairing_and_counters_against_np_unique():
+    """The in-order fast paths of unwrap, paired and counter_check give np.unique's answers."""
+    rng = np.random.default_rng(5)
+
+    def unwrap_ref(c):
+        d = np.diff(c.astype(np.int64)) % 256
+        return np.concatenate([[int(c[0])], int(c[0]) + np.cumsum(np.where(d > 128, d - 256, d))])
+
+    for trial in range(300):
+        n = rng.integers(10, 300)
+        steps = rng.choice([1, 1, 1, 1, 0, 2, -1, 128], n) if trial % 2 else np.ones(n, int)
+        c = ((np.cumsum(steps) + rng.integers(0, 256)) % 256).astype(float)
+        k = unwrap_ref(c)
+        assert np.array_equal(analysis.unwrap(c), k)
+        other = np.delete(c, rng.integers(0, len(c), 3)) if trial % 3 else c
+        common, idx = analysis.paired(c, other)
+        ref = np.intersect1d(k, unwrap_ref(other))
+        assert np.array_equal(common, ref)
+        for cc, i in zip((c, other), idx):
+            uk, first = np.unique(unwrap_ref(cc), return_index=True)
+            assert np.array_equal(i, first[np.searchsorted(uk, ref)])
+        _, first = np.unique(k, return_index=True)
+        assert counter_check(c)["duplicated"] == len(k) - len(first)
+        assert counter_check(c)["lost"] == int(k.max() - k.min() + 1 - len(first))
+
+
+def test_crc_two_bytes_a_step_against_the_codec():
+    from hil.codec import crc8_j1850
+
+    rng = np.random.default_rng(6)
+    for width in (2, 8, 12, 20, 63, 64):
+        data = rng.integers(0, 256, (300, width), dtype=np.uint8)
+        good = rng.random(300) < 0.5
+        for row in range(300):  # the right CRC, or one bit off
+            crc = crc8_j1850((0x140).to_bytes(4, "little") + bytes(data[row, :-1]))
+            data[row, -1] = crc if good[row] else crc ^ 1
+        fr = analysis.Frames(np.arange(300), data, True, False)
+        assert np.array_equal(analysis.crc_ok(fr, 0x140, width - 1), good)
+
+
+def test_blocked_first_order_is_the_recursion():
+    """first_order (blocked matrix products) is y[k] = a y[k-1] + u[k], y[0] = y0, at every
+    length around its block and piece boundaries."""
+    rng = np.random.default_rng(7)
+    a = 0.5
+    for n in (1, 2, 64, 65, 64 * 32 + 1, 64 * 65 + 1, 64 * 147 + 19, 64 * 200):
+        u = rng.normal(size=n)
+        y = np.empty(n)
+        y[0] = 0.25
+        for k in range(1, n):
+            y[k] = a * y[k - 1] + u[k]
+        assert np.allclose(analysis.first_order(u, a, 0.25), y, rtol=1e-12, atol=1e-12), n
+
+
+def test_summary_as_the_mcap_reader_reads_it(clean):
+    from mcap.reader import make_reader
+
+    with open(clean[0], "rb") as fh:
+        ours = analysis._summary(fh)
+        fh.seek(0)
+        lib = make_reader(fh).get_summary()
+    assert ours.chunk_indexes == lib.chunk_indexes and ours.channels == lib.channels
+    assert ours.metadata_indexes == lib.metadata_indexes and ours.attachment_indexes == lib.attachment_indexes
+    assert ours.statistics == lib.statistics and ours.schemas == lib.schemas
+
+
+def test_median_and_percentiles_as_numpy():
+    x = np.tile(np.array([999936, 999936, 1000192, 999936]), 1001)[:-1]  # periodic steps, odd length
+    assert analysis._median(x) == float(np.median(x)) and analysis._median(x[:-1]) == float(np.median(x[:-1]))
+    y = np.random.default_rng(8).normal(size=1001) * 1e6
+    s = analysis._stats_ms(y, ("mean", "p50", "p99", "max"))
+    assert s == {"mean": float(np.mean(y / 1e6)), "p50": float(np.percentile(y / 1e6, 50)),
+                 "p99": float(np.percentile(y / 1e6, 99)), "max": float(np.max(y / 1e6))}
+
+
 # ------------------------------------------------------------------ helpers
 def _b(v: int, n: int) -> list[int]:
     return [(v >> i) & 1 for i in range(n - 1, -1, -1)]
