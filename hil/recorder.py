@@ -281,7 +281,7 @@ def run_attachments(spec: BenchSpec) -> dict[str, tuple[str, bytes]]:
 
 
 BATCH_S = 0.002
-POLL_MAX = 4096  # frames per bus and poll
+POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
 DRAIN_S = 1.0
 
 
@@ -302,8 +302,8 @@ class RecorderNode(Node):
         # (SCHED_IDLE; nice 19 where that is refused). It is off the critical path, the
         # kernel buffers (16 MiB a bus) absorb its lag, lockstep backpressure bounds it, and a
         # kernel drop would still be counted (SO_RXQ_OVFL) and reported. With --rt the loop's
-        # SCHED_FIFO nodes preempt it anyway, and it gets the lowest realtime priority instead
-        # (hil.rt), so no other busy process on the machine can starve it.
+        # SCHED_FIFO nodes preempt it anyway, and SCHED_IDLE would let any other busy process
+        # on the machine starve it: it stays a normal process then (see hil.rt).
         if not self.rt:
             try:
                 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))

@@ -11,9 +11,10 @@ import ctypes
 import ctypes.util
 import os
 
-# The recorder is the lowest realtime priority: below every loop node, above everything
-# else on the machine, so a busy machine cannot starve the log while the loop runs.
-PRIORITY = {"emulator": 80, "servo": 70, "controller": 60, "recorder": 1}
+# The recorder stays a normal process: as a realtime one that falls behind, it would run
+# flat out catching up and push the realtime class into the kernel's RT throttling (seen:
+# a 410 ms stall of the whole loop). Starved, it drops frames instead, and they are counted.
+PRIORITY = {"emulator": 80, "servo": 70, "controller": 60}
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
