@@ -39,10 +39,23 @@ ENC, TORQUE = 0x09, 0x0E
 ACC, JS, MON, TRUTH, TICK = 0x100, 0x120, 0x140, 0x1FFF0000, 0x1FFF0100
 
 
+_OPEN: list[can.BusABC] = []  # this process's buses
+
+
 def _bus(addr, ids=None, fd=True):
     flt = None if ids is None else [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
                                      "extended": i > 0x7FF} for i in ids]
-    return can.Bus(interface="hil_udp", channel=addr[0], port=addr[1], fd=fd, can_filters=flt)
+    _OPEN.append(can.Bus(interface="hil_udp", channel=addr[0], port=addr[1], fd=fd, can_filters=flt))
+    return _OPEN[-1]
+
+
+def _proc(target, *args):
+    """One bare-chain process: `target`, then its buses shut down on every way out."""
+    try:
+        target(*args)
+    finally:
+        for b in _OPEN:
+            b.shutdown()
 
 
 def _msg(i, n, fd=True):
@@ -122,10 +135,10 @@ def _bare_recorder(stop, ready, rt):
 def bare_chain(cycles: int, rt: bool) -> float:
     ctx = mp.get_context("fork")
     ready, go, stop, result = ctx.Semaphore(0), ctx.Event(), ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=_bare_recorder, args=(stop, ready, rt))]
-    procs.append(ctx.Process(target=_bare_emulator, args=(cycles, ready, go, result, rt)))
-    procs += [ctx.Process(target=_bare_servo, args=(j, cycles, ready, go, rt)) for j in range(N_JOINTS)]
-    procs.append(ctx.Process(target=_bare_controller, args=(cycles, ready, go, rt)))
+    procs = [ctx.Process(target=_proc, args=(_bare_recorder, stop, ready, rt))]
+    procs.append(ctx.Process(target=_proc, args=(_bare_emulator, cycles, ready, go, result, rt)))
+    procs += [ctx.Process(target=_proc, args=(_bare_servo, j, cycles, ready, go, rt)) for j in range(N_JOINTS)]
+    procs.append(ctx.Process(target=_proc, args=(_bare_controller, cycles, ready, go, rt)))
     try:
         for p in procs:
             p.start()
