@@ -1150,7 +1150,11 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
                                   "frames of each id (bits_exact) applied to all its frames",
                       "bitrate": nominal, "data_bitrate": data_rate, "messages": per,
                       "kernel_dropped": int(log.stats.get(bus, {}).get("kernel_dropped", 0)),
+                      "unrecorded_at_stop": int(log.stats.get(bus, {}).get("unrecorded_at_stop", 0)),
                       "over_capacity": peak > 100.0}
+        if buses[bus]["unrecorded_at_stop"]:
+            warnings.append(f"{bus} bus: {buses[bus]['unrecorded_at_stop']} frames were still queued when the "
+                            "recorder stopped (it lagged behind the bus); they are not in the log")
         if peak > 100.0:
             warnings.append(f"{bus} bus would be over 100 % on real hardware (peak {peak:.0f} % in 10 ms "
                             "windows); vcan and udp hide this")
@@ -1251,6 +1255,7 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
         "buses": buses,
         "timing": {**timing, "cycle_time_violations": ct_total},
         "frames": {**totals, "kernel_dropped": sum(b["kernel_dropped"] for b in buses.values()),
+                   "unrecorded_at_stop": sum(b["unrecorded_at_stop"] for b in buses.values()),
                    "per_message": per_msg},
         "deviation": deviation,
         "dob": dob,

@@ -134,6 +134,7 @@ class BusStats:
     corrupt: int = 0
     unknown: int = 0
     kernel_dropped: int = 0
+    unrecorded_at_stop: int = 0  # still queued when the final drain ended (a lagging recorder)
 
 
 class MCAPRecorder(can.Listener):
@@ -283,6 +284,7 @@ def run_attachments(spec: BenchSpec) -> dict[str, tuple[str, bytes]]:
 BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
 DRAIN_S = 1.0
+COUNT_S = 0.2  # then at most this long counting the frames left unrecorded
 
 
 class RecorderNode(Node):
@@ -380,6 +382,11 @@ class RecorderNode(Node):
         quiet, t_end = 0, self.clock.now() + DRAIN_S
         while quiet < 3 and self.clock.now() < t_end:
             quiet = quiet + 1 if self._poll(0.02) == 0 else 0
+        # what a lagging recorder could not take in time is counted, never silently lost
+        t_end = self.clock.now() + COUNT_S
+        for name, b in self.bus.items():
+            while self.clock.now() < t_end and b.recv(timeout=0.0) is not None:
+                self.rec.stats[name].unrecorded_at_stop += 1
 
     def deactivate(self) -> None:
         if self.rec is not None:

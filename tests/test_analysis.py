@@ -77,7 +77,7 @@ def node_status_period() -> int:
 
 
 def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, node_status_every: int | None = None,
-          edit=None) -> list[dict]:
+          edit=None, unrecorded: int = 0) -> list[dict]:
     """Write a 3-joint paper-fig15 log of n cycles; `edit(frames)` may change the frame list
     (each a dict with t (ns), bus, msg, name, k) before it is recorded in time order."""
     node_status_every = node_status_every or node_status_period()
@@ -127,6 +127,7 @@ def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, no
     for f in sorted(frames, key=lambda f: f["t"]):  # receive order is time order
         f["msg"].timestamp = f["t"] / 1e9
         rec.record(f["bus"], f["msg"])
+    rec.stats["drive"].unrecorded_at_stop = unrecorded  # as a lagging recorder counts them at its stop
     rec.stop()
     return frames
 
@@ -519,3 +520,13 @@ def _longest_run(bits: list[int]) -> int:
         run = run + 1 if a == b else 1
         best = max(best, run)
     return best
+
+
+def test_frames_left_unrecorded_at_stop_are_reported(tmp_path, clean):
+    """A recorder that lagged counts what it could not take at its stop; inspect reports it."""
+    assert clean[2]["frames"]["unrecorded_at_stop"] == 0
+    path = tmp_path / "lagged.mcap"
+    build(path, n=200, unrecorded=7)
+    r = inspect_log(path)
+    assert r["buses"]["drive"]["unrecorded_at_stop"] == 7 and r["frames"]["unrecorded_at_stop"] == 7
+    assert any("7 frames were still queued" in w for w in r["warnings"])
