@@ -438,8 +438,10 @@ class Signals(Mapping):
     """A message's signals over its frames, by name, each decoded on first use and then kept: the
     figures read a few signals of each message, several times over."""
 
-    def __init__(self, frames: Frames, signals: dict, _decoded: dict | None = None):
+    def __init__(self, frames: Frames, signals: dict, _decoded: dict | None = None,
+                 cycle_ns: int | None = None):
         self.frames = frames
+        self.cycle_ns = cycle_ns  # the frames' nominal spacing where cycles follow the wall clock
         self._sigs = signals
         self._decoded = {} if _decoded is None else _decoded  # by DBC name; shared by `renamed` views
 
@@ -460,20 +462,20 @@ class Signals(Mapping):
 
     def renamed(self, names: dict[str, str]) -> Signals:
         """A view with signal `names[k]` under the name k."""
-        return Signals(self.frames, {k: self._sigs[v] for k, v in names.items()}, self._decoded)
+        return Signals(self.frames, {k: self._sigs[v] for k, v in names.items()}, self._decoded, self.cycle_ns)
 
     @property
     def cycle(self) -> np.ndarray:
         """The frames' E2E counters unwrapped to cycle numbers (`unwrap`), computed once."""
         key = ("unwrap", self._sigs["Counter"].name)  # a tuple: never a signal's name
         if key not in self._decoded:
-            self._decoded[key] = unwrap(self["Counter"])
+            self._decoded[key] = unwrap(self["Counter"], self.frames.t, self.cycle_ns)
         return self._decoded[key]
 
 
-def decode_all(frames: Frames, msg) -> Signals:
-    """Every signal of `msg` over `frames` (each decoded when first read)."""
-    return Signals(frames, {s.name: s for s in msg.signals})
+def decode_all(frames: Frames, msg, cycle_ns: int | None = None) -> Signals:
+    """Every signal of `msg` over `frames` (each decoded when first read); `cycle_ns` as in `unwrap`."""
+    return Signals(frames, {s.name: s for s in msg.signals}, cycle_ns=cycle_ns)
 
 
 def _crc8_table() -> np.ndarray:
@@ -538,8 +540,12 @@ def sequence_check(s: np.ndarray) -> dict[str, int]:
     return {"lost": lost, "duplicated": int(len(s) - len(first)), "out_of_order": ooo}
 
 
-def unwrap(counter: np.ndarray) -> np.ndarray:
-    """Cycle index from an 8-bit counter (steps of 1..128 forward)."""
+def unwrap(counter: np.ndarray, t: np.ndarray | None = None, cycle_ns: int | None = None) -> np.ndarray:
+    """Cycle index from an 8-bit counter (steps of 1..128 forward).
+
+    With the frames' times and their nominal spacing (realtime logs, whose cycles follow the
+    wall clock), a gap of more than 128 lost frames is resolved too: each step gets the
+    multiple of 256 that brings it closest to the elapsed time over the spacing."""
     out = np.empty(len(counter), np.int64)
     if len(out) == 0:
         return out
@@ -551,6 +557,8 @@ def unwrap(counter: np.ndarray) -> np.ndarray:
     d += 127
     d &= 255
     d -= 127
+    if t is not None and cycle_ns:
+        d += 256 * np.maximum(np.rint((np.diff(t) / cycle_ns - d) / 256), 0).astype(np.int64)
     np.cumsum(d, out=d)
     d += c0
     out[0] = c0
@@ -988,6 +996,7 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
         else:
             warnings.append(f"no {att} attachment: {bus} frames are counted but not decoded")
     meta = log.meta
+    realtime = meta.get("mode") == "realtime"
     period = float(meta.get("period_s", "0.001"))
     joints = json.loads(meta.get("joints", "[]"))
     bus_cfg = json.loads(meta.get("buses", "{}"))
@@ -1014,7 +1023,7 @@ def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) 
             fr = Frames(fr.t[ok], fr.data[ok], fr.is_fd, fr.is_ext)
         if fr is None or not len(fr.t):
             return None
-        return fr, decode_all(fr, m)
+        return fr, decode_all(fr, m, int(m.cycle_time * 1e6) if realtime and m.cycle_time else None)
 
     # integrity on control frames (E2E)
     per_msg = {}

@@ -530,3 +530,17 @@ def test_frames_left_unrecorded_at_stop_are_reported(tmp_path, clean):
     r = inspect_log(path)
     assert r["buses"]["drive"]["unrecorded_at_stop"] == 7 and r["frames"]["unrecorded_at_stop"] == 7
     assert any("7 frames were still queued" in w for w in r["warnings"])
+
+
+def test_a_loss_longer_than_the_counter_is_resolved_by_time_in_realtime(tmp_path):
+    """300 AccRef_J1 frames lost in a row: more than the 8-bit counter spans. In a realtime log,
+    whose cycles follow the wall clock, the frame times resolve it; the 8-bit gap alone would
+    say 300 - 256 = 44."""
+    def burst(frames):
+        frames[:] = [f for f in frames if not (f["name"] == "AccRef_J1" and 200 <= f["k"] < 500)]
+
+    path = tmp_path / "burst.mcap"
+    build(path, realtime=True, edit=burst)
+    r = inspect_log(path)
+    assert r["frames"]["per_message"]["AccRef_J1"]["lost"] == 300
+    assert r["frames"]["per_message"]["AccRef_J0"]["lost"] == 0
