@@ -70,7 +70,8 @@ def bench_cycles(path: Path) -> dict:
     for m in db.messages:
         if m.name.startswith("AccRef_J"):
             fr = log.buses["control"][m.frame_id]
-            k = unwrap(decode_all(fr, m)["Counter"], fr.t, int(m.cycle_time * 1e6))  # realtime: time resolves long gaps
+            # realtime: the frame times resolve gaps longer than the 8-bit counter
+            k = unwrap(decode_all(fr, m)["Counter"], fr.t, int(m.cycle_time * 1e6))
             t = np.full(n, np.nan)
             ok = (k >= 0) & (k < n)
             t[k[ok]] = fr.t[ok]

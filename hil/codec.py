@@ -64,7 +64,6 @@ def servo_node(joint: int) -> int:
 crc8_j1850 = crcmod.mkCrcFun(0x11D, initCrc=0x00, rev=False, xorOut=0xFF)
 
 
-
 # ------------------------------------------------------------------ resolution
 def _load(path: Path) -> Database:
     try:

@@ -71,7 +71,7 @@ class Controller:
         return 0.0 if sigma >= self.eps else self.lam_max * float(np.sqrt(1.0 - (sigma / self.eps) ** 2))
 
     def _inverse(self, J: np.ndarray) -> tuple[np.ndarray, float, bool]:
-        Jinv, lam, _ = dls(J, self._damping)
+        Jinv, lam = dls(J, self._damping)
         return Jinv, lam, lam > 0.0
 
     def _offline_ik(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

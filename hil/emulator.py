@@ -133,18 +133,10 @@ class Plant:
         return Sample(self.pll_pos.copy(), self.pll_vel.copy(), self.q.copy(), self.v.copy(),
                       self.tau_cmd_joint - self.J_n * self.a)
 
-    def joint_torque(self, motor_cmd: np.ndarray) -> np.ndarray:
-        """The torque the motors really produce at the joints from the drives' setpoints."""
-        return self._torque_base(motor_cmd) * self._ripple_factor()
-
     def _torque_base(self, motor_cmd: np.ndarray) -> np.ndarray:
         """Saturated setpoint through the gear and the true torque constant (per period)."""
         tau_m = np.minimum(np.maximum(motor_cmd, -self.tau_lim_motor), self.tau_lim_motor)
         return self._gain * tau_m
-
-    def _ripple_factor(self) -> np.ndarray:
-        """1 + ripple sin(periods per rev * motor angle + phase) (per substep: it follows q)."""
-        return 1.0 + self.ripple * np.sin(self._ripple_k * self.q + self.ripple_phase)
 
     def _external(self) -> np.ndarray:
         c = self.cfg.emulator.contact
@@ -159,7 +151,7 @@ class Plant:
 
         The per-joint terms are computed on Python floats and only Pinocchio gets arrays: for
         a handful of joints one numpy call costs more than its arithmetic, and this runs in
-        the emulator's critical path every period (measured: 154 -> 61 us a period)."""
+        the emulator's critical path every period (measured side by side: 101 -> 34 us a period)."""
         m, d = self.model, self.data
         dt = self.T / self.substeps
         cmd = np.where(enabled, motor_cmd, 0.0)
@@ -176,7 +168,8 @@ class Plant:
         pll_pos, pll_vel = self.pll_pos.tolist(), self.pll_vel.tolist()
         q, v = self.q.tolist(), self.v.tolist()
         for _ in range(self.substeps):
-            # motor torque with ripple (it follows q), less viscous and Coulomb friction
+            # motor torque with ripple, 1 + ripple sin(periods per rev * motor angle + phase)
+            # (it follows q, so per substep), less viscous and Coulomb friction
             tau = np.array([base * (1.0 + rip * math.sin(rk * qi + ph)) - (visc * vi + coul * math.tanh(vi * inv))
                             for (base, rip, rk, ph, visc, coul, inv), qi, vi in zip(joints, q, v)])
             if contact is not None:

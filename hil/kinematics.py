@@ -7,7 +7,6 @@ and the bias acceleration J_aco_dot q_dot (eq. 12), all in the world frame.
 from __future__ import annotations
 
 from pathlib import Path
-
 from typing import Callable
 
 import numpy as np
@@ -74,11 +73,10 @@ class Kinematics:
         raise ValueError(f"IK did not converge to {x.tolist()} (residual {np.linalg.norm(e):.2e} m)")
 
 
-def dls(J: np.ndarray, lam: float | Callable[[float], float]) -> tuple[np.ndarray, float, float]:
-    """Damped least-squares inverse J^T (J J^T + lam^2 I)^-1, the damping used and the
-    smallest singular value, from one SVD: V diag(s / (s^2 + lam^2)) U^T, the pseudo-inverse
-    at lam = 0. `lam` may be a function of the smallest singular value (chosen from it)."""
+def dls(J: np.ndarray, lam: float | Callable[[float], float]) -> tuple[np.ndarray, float]:
+    """Damped least-squares inverse J^T (J J^T + lam^2 I)^-1 and the damping used, from one
+    SVD: V diag(s / (s^2 + lam^2)) U^T, the pseudo-inverse at lam = 0. `lam` may be a function
+    of the smallest singular value (the damping chosen from it)."""
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
-    sigma_min = float(s[-1])
-    lam = lam(sigma_min) if callable(lam) else lam
-    return (Vt.T * (s / (s * s + lam * lam))) @ U.T, lam, sigma_min
+    lam = lam(float(s[-1])) if callable(lam) else lam
+    return (Vt.T * (s / (s * s + lam * lam))) @ U.T, lam

@@ -19,12 +19,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import struct
-from array import array
 import platform
 import select
+import struct
 import sys
 import time
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
