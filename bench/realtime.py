@@ -25,6 +25,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import shutil
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -86,6 +87,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--scenario", default="paper-fig15")
     ap.add_argument("--rt", action="store_true", help="run the bench with --rt, and the empty loop likewise")
+    ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the run's MCAP in DIR")
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if not a.in_netns and os.geteuid() == 0 and subprocess.run(
@@ -108,7 +110,12 @@ def main() -> None:
         empty.join()
         if bench.returncode != 0:
             raise SystemExit(f"bench run failed: {err.strip().splitlines()[-1]}")
-        b = bench_cycles(Path(out.strip().splitlines()[-1]))
+        log_path = Path(out.strip().splitlines()[-1])
+        b = bench_cycles(log_path)
+        if a.keep:
+            a.keep.mkdir(parents=True, exist_ok=True)
+            kept = a.keep / log_path.name
+            shutil.copyfile(log_path, kept)
         e = np.load(f"{tmp}/empty.npz")
 
     # the empty loop, on its own schedule: wake k later than deadline k+1 is a miss
@@ -163,6 +170,8 @@ def main() -> None:
                       "p99": round(float(np.percentile(period, 99)), 4), "max": round(float(period.max()), 4)},
         "floor_met": bool(bench_rate <= empty_rate + 0.01),
     }
+    if a.keep:
+        res["log"] = str(kept)
     print(json.dumps(res, indent=2))
 
 

@@ -184,12 +184,14 @@ class ServoNode(Node):
                 acc = 0.0
             self.s, out = servo_step(self.p, self.s, ServoInputs(q, q_dot, acc, hold))
             torque_ok = self.bringup.torque_allowed
-            self._send_drive([("set_input_torque", motor_torque(self.p, out.tau_cmd))])
+            # JointState first: the controller's AccRef(k) is the loop's critical path, while
+            # the torque has until the emulator's mid-period collection
             self.control_bus.send(cc.joint_state(
                 self.j, k, Q=q, Qd=q_dot, TauDisHat=out.tau_dis_hat, Iq=out.i_q,
                 DobActive=int(self.p.dob_enabled), Saturated=int(out.saturated),
                 AccRefStale=int(out.acc_ref_stale and k > 0), Holding=int(out.holding),
                 DriveFault=int(not torque_ok), EncoderLate=0))
+            self._send_drive([("set_input_torque", motor_torque(self.p, out.tau_cmd))])
             if self.hb is not None and self.spec.torque_enabled:  # a dry run never arms the axis
                 self.bringup, cmds = self.bringup.step(self.hb, self.clock.now(), cfg.servo.bringup_timeout_s)
                 self._send_drive(cmds)

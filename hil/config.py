@@ -159,7 +159,7 @@ class Limit(_Strict):
 class RuntimeConfig(_Strict):
     lockstep_timeout_s: Pos = 3.0  # a lockstep input missing this long is a fault
     heartbeat_timeout_s: Pos = 2.0  # a node silent this long stops the bench
-    busy_wait_s: NonNeg = 0.00015  # realtime: spin this long before each deadline (oversleep p99 ~0.1 ms)
+    busy_wait_s: NonNeg = 0.00008  # realtime: spin this long before each deadline (oversleep p99 75 us here)
     drive_timeout_s: Pos = 5.0  # --no-emulator: every drive must heartbeat within this
 
 

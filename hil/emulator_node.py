@@ -92,7 +92,8 @@ class EmulatorNode(Node):
 
     def _send_truth(self, k: int, s: Sample, applied: int) -> None:
         """Sim-only ground truth of sample k and the axes that applied torque over period k.
-        Sent after the next sample, while the servos compute: off the loop's critical path."""
+        Sent after the next sample, off the loop's critical path (in realtime at its mid-period,
+        once the servos, who need the CPUs first, are done)."""
         cc = self.spec.control
         c = k & 0xFF
         for m in cc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot, TauDis=s.tau_dis):
@@ -192,9 +193,9 @@ class EmulatorNode(Node):
             for a in self.axes:
                 a.torque_seen = False
             sample = self._send_sample(k)
-            if truth is not None:
-                self._send_truth(*truth)
             if self.spec.lockstep:
+                if truth is not None:
+                    self._send_truth(*truth)
                 self._collect_lockstep()
             else:
                 # torque(k) acts over the whole period whenever it arrives, so sleep on the
@@ -202,6 +203,8 @@ class EmulatorNode(Node):
                 # torque frame: a frame that wakes a sleeping reader costs its sender (the
                 # servo) 20-50 us on a VM, a timer wake-up costs nobody else anything
                 self.clock.sleep_until(t0 + (k + 0.5) * T)
+                if truth is not None:
+                    self._send_truth(*truth)
                 drain(self.drive_bus, self._on_drive)
                 cutoff = t0 + (k + 1) * T - late_margin
                 while not all(a.torque_seen for a in self.axes if a.torque_enabled):

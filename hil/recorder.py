@@ -88,6 +88,8 @@ def _signal_schema(msg) -> dict:
     return {"type": "object", "title": f"dbc.{msg.name}", "properties": props}
 
 
+BYTE_TEXT = [str(b) for b in range(256)]  # a byte's JSON text, looked up: 2x faster than str() each
+
 PACKED_ENCODING = "hil-packed-v2"
 PACKED_LAYOUT = (
     "hil-packed-v2, all little-endian: magic 'HPK2', u32 number of blocks, then per block (one "
@@ -106,8 +108,8 @@ class PackedBatch:
         self.n = 0
         self.t_last = 0
 
-    def add(self, t: int, msg: can.Message, data: bytes) -> None:
-        key = (msg.arbitration_id, msg.is_extended_id | msg.is_fd << 1 | msg.bitrate_switch << 2, len(data))
+    def add(self, t: int, frame_id: int, flags: int, data: bytes) -> None:
+        key = (frame_id, flags, len(data))
         block = self.blocks.get(key)
         if block is None:
             block = self.blocks[key] = (array("q"), bytearray())
@@ -190,22 +192,27 @@ class MCAPRecorder(can.Listener):
 
     def record(self, bus_name: str, msg: can.Message) -> None:
         t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+        self.record_frame(bus_name, t, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+                          bytes(msg.data))
+
+    def record_frame(self, bus_name: str, t: int, frame_id: int, is_extended: bool, is_fd: bool, brs: bool,
+                     data: bytes) -> None:
+        """One frame received at `t` (ns): raw, packed and, when the DBC knows it and it passes
+        its checks, decoded."""
         st = self.stats[bus_name]
         st.frames += 1
-        data = bytes(msg.data)
         batch = self._batch[bus_name]
-        batch.add(t, msg, data)
-        if len(batch) >= PACKED_BATCH:
+        batch.add(t, frame_id, is_extended | is_fd << 1 | brs << 2, data)
+        if batch.n >= PACKED_BATCH:
             self._flush_packed(bus_name)
-        key = (bus_name, msg.arbitration_id, msg.is_extended_id, msg.is_fd, len(data))
+        key = (bus_name, frame_id, is_extended, is_fd, len(data))
         head = self._raw_head.get(key)
         if head is None:
             head = self._raw_head[key] = '{"id":%d,"is_extended":%s,"is_fd":%s,"dlc":%d,"data":[' % (
-                msg.arbitration_id, "true" if msg.is_extended_id else "false",
-                "true" if msg.is_fd else "false", len(data))
-        self._raw[bus_name].log((head + ",".join(map(str, data)) + "]}").encode(), log_time=t)
+                frame_id, "true" if is_extended else "false", "true" if is_fd else "false", len(data))
+        self._raw[bus_name].log((head + ",".join([BYTE_TEXT[b] for b in data]) + "]}").encode(), log_time=t)
         try:
-            lay = self.codecs[bus_name].check(msg.arbitration_id, data)
+            lay = self.codecs[bus_name].check(frame_id, data)
         except DecodeError as exc:
             if "unknown frame id" in str(exc):
                 st.unknown += 1
@@ -213,7 +220,7 @@ class MCAPRecorder(can.Listener):
                 st.corrupt += 1
             return
         values = lay.fast.values(data)
-        chan, tmpl, tick_at = self._dec[(bus_name, msg.arbitration_id)]
+        chan, tmpl, tick_at = self._dec[(bus_name, frame_id)]
         chan.log((tmpl % values).encode(), log_time=t)
         if tick_at is not None:
             self.last_tick = int(values[tick_at])
@@ -287,6 +294,22 @@ DRAIN_S = 1.0
 COUNT_S = 0.2  # then at most this long counting the frames left unrecorded
 
 
+def queued_frames(bus: can.BusABC, limit: int) -> list[tuple[int, int, bool, bool, bool, bytes]]:
+    """Up to `limit` frames already queued, as `LoopbackUdpBus.recv_frames` gives them: in bulk
+    where the backend can (hil_udp), else one can.Message at a time."""
+    bulk = getattr(bus, "recv_frames", None)
+    if bulk is not None:
+        return bulk(limit)
+    out = []
+    while len(out) < limit:
+        msg = bus.recv(timeout=0.0)
+        if msg is None:
+            break
+        out.append((int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns(), msg.arbitration_id,
+                    msg.is_extended_id, msg.is_fd, msg.bitrate_switch, bytes(msg.data)))
+    return out
+
+
 class RecorderNode(Node):
     """The recorder process. Reads both buses (and events on stdin) until stopped, then
     drains what the kernel still holds and finalizes the file."""
@@ -334,12 +357,11 @@ class RecorderNode(Node):
                 name, b = self._fds[fd]
                 # bounded, so a recorder that falls behind still beats its heartbeat; what
                 # it cannot take stays queued (and a kernel drop would be counted)
-                for _ in range(POLL_MAX):
-                    msg = b.recv(timeout=0.0)
-                    if msg is None:
-                        break
-                    self.rec.record(name, msg)
-                    n += 1
+                frames = queued_frames(b, POLL_MAX)
+                record = self.rec.record_frame
+                for frame in frames:
+                    record(name, *frame)
+                n += len(frames)
             else:
                 line = self.events_in.readline()
                 if not line:
@@ -385,8 +407,8 @@ class RecorderNode(Node):
         # what a lagging recorder could not take in time is counted, never silently lost
         t_end = self.clock.now() + COUNT_S
         for name, b in self.bus.items():
-            while self.clock.now() < t_end and b.recv(timeout=0.0) is not None:
-                self.rec.stats[name].unrecorded_at_stop += 1
+            while self.clock.now() < t_end and (left := len(queued_frames(b, 256))):
+                self.rec.stats[name].unrecorded_at_stop += left
 
     def deactivate(self) -> None:
         if self.rec is not None:
