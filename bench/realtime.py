@@ -56,7 +56,12 @@ def empty_loop(duration: float, busy: float, out: str, start_evt, rt: bool) -> N
 
 
 def bench_cycles(path: Path) -> dict:
-    """Per cycle: sample time, AccRef-complete time (NaN if none), from the MCAP."""
+    """Per sample: its schedule cycle, its time (the first encoder frame; NaN if the log lacks
+    them all) and the time its AccRefs were all on the bus (NaN if the log lacks one).
+
+    The servos count samples, so AccRef(c) answers the c-th sample. The emulator logs which
+    cycles it skipped after a stall ("skipped" events), so the c-th sample's cycle is known
+    exactly, and frames the recorder lost never shift the pairing."""
     import cantools
 
     from hil.analysis import decode_all, load, unwrap
@@ -64,22 +69,36 @@ def bench_cycles(path: Path) -> dict:
     log = load(path)
     db = cantools.database.load_string(log.attachments["control.dbc"].decode(), database_format="dbc")
     ddb = cantools.database.load_string(log.attachments["drive.dbc"].decode(), database_format="dbc")
-    enc_id = min(m.frame_id for m in ddb.messages if m.name.endswith("Get_Encoder_Estimates"))
-    ts = log.buses["drive"][enc_id].t.astype(float)
-    n = len(ts)
-    acc = []
+    events = {e["event"]: e for e in log.events}
+    t0, n_cycles = events["schedule"]["t0_wall_ns"], int(events["done"]["cycle"])
+    sampled = np.ones(n_cycles, bool)
+    for e in log.events:
+        if e["event"] == "skipped" and e.get("node") == "emulator":
+            sampled[e["cycle"]:e["cycle"] + e["count"]] = False
+    sched = np.flatnonzero(sampled)
+    n = len(sched)
+    # a sample goes out at or just after its deadline: floor finds its cycle
+    slot = np.full(n_cycles, -1)
+    slot[sched] = np.arange(n)
+    ts = np.full(n, np.nan)
+    for m in ddb.messages:
+        if m.name.endswith("Get_Encoder_Estimates") and m.frame_id in log.buses["drive"]:
+            t = log.buses["drive"][m.frame_id].t
+            i = slot[np.clip(np.floor((t - t0) / (T * 1e9)).astype(np.int64), 0, n_cycles - 1)]
+            ts[i[i >= 0]] = np.fmin(ts[i[i >= 0]], t[i >= 0])
+    done = np.full(n, -np.inf)
     for m in db.messages:
-        if m.name.startswith("AccRef_J"):
+        if m.name.startswith("AccRef_J") and m.frame_id in log.buses["control"]:
             fr = log.buses["control"][m.frame_id]
             # realtime: the frame times resolve gaps longer than the 8-bit counter
             k = unwrap(decode_all(fr, m)["Counter"], fr.t, int(m.cycle_time * 1e6))
             t = np.full(n, np.nan)
             ok = (k >= 0) & (k < n)
             t[k[ok]] = fr.t[ok]
-            acc.append(t)
-    done = np.max(np.stack(acc), axis=0)
-    events = {e["event"]: e for e in log.events}
-    return {"ts": ts, "done": done, "schedule": events.get("schedule"), "emu": events.get("done", {})}
+            done = np.maximum(done, t)  # NaN wherever any joint's AccRef is missing
+    dropped = sum(st.get("kernel_dropped", 0) + st.get("unrecorded_at_stop", 0) for st in log.stats.values())
+    return {"cycles": n_cycles, "sched": sched, "ts": ts, "done": done, "t0": t0, "emu": events["done"],
+            "dropped": dropped}
 
 
 def main() -> None:
@@ -124,24 +143,20 @@ def main() -> None:
     late_e = wake - k * T * 1e9
     empty_miss_wall = e["wall0_ns"] + (k[late_e > T * 1e9] * T * 1e9)
     # only the part of the empty loop that overlaps the bench's run counts
-    t_first, t_last = b["ts"][0], b["ts"][-1]
+    t_first, t_last = np.nanmin(b["ts"]), np.nanmax(b["ts"])
     in_run = (e["wall0_ns"] + k * T * 1e9 >= t_first) & (e["wall0_ns"] + k * T * 1e9 <= t_last)
     empty_rate = float(np.mean(late_e[in_run] > T * 1e9))
 
-    # the bench: cycle k's AccRefs must be in before the deadline of k+1; cycles the emulator
+    # the bench: sample k's AccRefs must be in before the deadline of k+1; cycles the emulator
     # skipped after a stall were never sampled, and count as misses too
-    sched = b["schedule"]
-    n_sched = int(round((t_last - sched["t0_wall_ns"]) / (T * 1e9))) + 1 if sched else len(b["ts"])
-    ts, done = b["ts"], b["done"]
-    deadline_next = np.append(ts[1:], ts[-1] + T * 1e9)
-    if sched:
-        # samples go out at or just after their deadline: floor finds it
-        deadline_next = sched["t0_wall_ns"] + (np.floor((ts - sched["t0_wall_ns"]) / (T * 1e9)) + 1) * T * 1e9
+    ts, done, t0, sched = b["ts"], b["done"], b["t0"], b["sched"]
+    n_sched = b["cycles"]
+    deadline_next = t0 + (sched + 1) * T * 1e9
     miss = np.isnan(done) | (done > deadline_next)
     skipped = int(b["emu"].get("skipped", 0))
     bench_rate = (int(miss.sum()) + skipped) / max(n_sched, 1)
     # ours: a bench miss with no empty-loop miss within one period of its cycle
-    miss_t = ts[miss]
+    miss_t = t0 + sched[miss] * T * 1e9
     if len(empty_miss_wall):
         idx = np.searchsorted(empty_miss_wall, miss_t)
         near = np.zeros(len(miss_t), bool)
@@ -151,8 +166,9 @@ def main() -> None:
         ours = int(np.sum(~near))
     else:
         ours = int(len(miss_t))
-    loop = (done - ts)[~np.isnan(done)] / 1e6
-    period = np.diff(ts) / 1e6
+    loop = (done - ts)[np.isfinite(done - ts)] / 1e6
+    step = np.diff(ts)[np.diff(sched) == 1]  # the period between consecutive samples, both logged
+    period = step[np.isfinite(step)] / 1e6
     res = {
         "duration_s": a.duration,
         "rt": a.rt,
@@ -164,6 +180,9 @@ def main() -> None:
         "ratio_to_empty_loop": round(bench_rate / empty_rate, 2) if empty_rate else None,
         "bench_misses_not_explained_by_a_stall": ours,
         "emulator_skipped_cycles": skipped,
+        # never sent (the controller, late, skipped to the newest JointStates) or not in the log
+        "cycles_missing_an_accref": int(np.isnan(done).sum()),
+        "frames_the_recorder_lost": b["dropped"],  # nonzero: the log, and so these figures, are partial
         "loop_latency_ms": {"p50": round(float(np.percentile(loop, 50)), 4),
                             "p99": round(float(np.percentile(loop, 99)), 4), "max": round(float(loop.max()), 4)},
         "period_ms": {"mean": round(float(period.mean()), 4), "std": round(float(period.std()), 4),

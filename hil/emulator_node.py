@@ -178,14 +178,17 @@ class EmulatorNode(Node):
             if self.spec.lockstep:
                 self._backpressure(k)
             else:
-                due = int((self.clock.now() - t0) / T)
-                while due > k and k < n:
+                due = min(int((self.clock.now() - t0) / T), n)
+                if due > k:
                     # more than a period late (the machine stalled us): the robot kept moving,
                     # so integrate the missed periods with the held setpoints, but send no
-                    # stale samples; the schedule stays on its absolute deadlines
-                    self._step_plant()
-                    self.skipped += 1
-                    k += 1
+                    # stale samples; the schedule stays on its absolute deadlines. The log
+                    # says which cycles were never sampled.
+                    self.status.event("skipped", cycle=k, count=due - k)
+                    for _ in range(due - k):
+                        self._step_plant()
+                    self.skipped += due - k
+                    k = due
                 if k >= n:
                     break
                 self.cycle = k

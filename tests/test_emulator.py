@@ -6,6 +6,8 @@ from the arm3 geometry, not from running the emulator.
 
 from __future__ import annotations
 
+import io
+import json
 import math
 
 import numpy as np
@@ -16,8 +18,11 @@ from firmware_sim.odrive import (AXIS_ERROR_ESTOP_REQUESTED, AXIS_STATE_CLOSED_L
                                  CONTROL_MODE_TORQUE)
 from firmware_sim.servo import ServoParams, joint_from_encoder, motor_torque
 from hil import config
+from hil.bench import BenchSpec
 from hil.emulator import Axis, Plant
+from hil.emulator_node import EmulatorNode
 from hil.kinematics import load_model
+from hil.runtime import Clock, Status, StopFlag
 
 L1, L2 = 0.40, 0.35  # arm3 upper arm and forearm
 G0 = 9.81
@@ -293,3 +298,64 @@ def test_same_seed_same_samples():
         for f in ("pos_rev", "vel_rev_s", "q", "q_dot", "tau_dis"):
             np.testing.assert_array_equal(getattr(sa, f), getattr(sb, f))
     assert any(not np.array_equal(sa.pos_rev, sc.pos_rev) for sa, sc in zip(a, c))
+
+
+class SteppedClock(Clock):
+    """Time that moves only when slept on, exactly to the deadline; one sleep overruns by
+    `stall_s`, as if the machine took the CPU away."""
+
+    def __init__(self, stall_at: int, stall_s: float):
+        self.t, self.sleeps, self.stall_at, self.stall_s = 100.0, 0, stall_at, stall_s
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, deadline: float, busy_tail: float = 0.0) -> None:
+        self.t = max(self.t, deadline)
+        self.sleeps += 1
+        if self.sleeps == self.stall_at:
+            self.t += self.stall_s
+
+
+class StopAfterRun(StopFlag):
+    def __init__(self, done):
+        super().__init__(install=False)
+        self.done = done
+
+    def __bool__(self) -> bool:
+        return self.done()
+
+
+def test_realtime_emulator_skips_the_cycles_a_stall_took_and_logs_them():
+    """A stall of 3.2 periods in the middle of cycle 5: cycles 6 and 7 are due before the
+    emulator can sample again, so they are integrated but never sampled; the event names them,
+    and the frames on the buses agree (no encoder sample, no SimTick for them)."""
+    cfg = base_cfg()
+    cfg.duration_s = 12 * cfg.period_s
+    spec = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"})
+    status = io.StringIO()
+    # two sleeps a cycle (to the deadline, to mid-period): sleep 12 is cycle 5's second
+    node = EmulatorNode(spec, status=Status("emulator", stream=status), clock=SteppedClock(12, 3.2 * cfg.period_s),
+                        stop=StopAfterRun(lambda: node.cycle >= cfg.cycles))
+    control, drive = spec.open("control"), spec.open("drive")
+    try:
+        node.configure()
+        node.run()
+        frames = {"control": [], "drive": []}
+        for name, bus in (("control", control), ("drive", drive)):
+            while (m := bus.recv(timeout=0.0)) is not None:
+                frames[name].append(m)
+    finally:
+        node.shutdown()
+        control.shutdown()
+        drive.shutdown()
+    events = [json.loads(line) for line in status.getvalue().splitlines()]
+    skipped = [e for e in events if e.get("event") == "skipped"]
+    assert [(e["cycle"], e["count"]) for e in skipped] == [(6, 2)]
+    assert next(e for e in events if e.get("event") == "done")["skipped"] == 2
+    tick_id = spec.control.message("SimTick").frame_id
+    ticks = [int(spec.control.decode(m.arbitration_id, m.data)[1]["Cycle"]) for m in frames["control"]
+             if m.arbitration_id == tick_id]
+    assert ticks == [k for k in range(cfg.cycles) if k not in (6, 7)]
+    enc_id = spec.drive.message(f"Axis{cfg.joints[0].node_id}_Get_Encoder_Estimates").frame_id
+    assert sum(m.arbitration_id == enc_id for m in frames["drive"]) == cfg.cycles - 2
