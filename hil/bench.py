@@ -51,10 +51,10 @@ class BenchSpec:
         if errors:
             raise BusError("; ".join(errors))
 
-    def open(self, name: str, ids: list[int] | None = None) -> can.BusABC:
+    def open(self, name: str, ids: list[int] | None = None, rcvbuf: int = busmod.RCVBUF) -> can.BusABC:
         """Open one bus, with exact-ID receive filters when `ids` is given."""
         filters = None
         if ids is not None:
             filters = [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
                         "extended": i > 0x7FF} for i in ids]
-        return busmod.open_bus(self.buses[name], filters)
+        return busmod.open_bus(self.buses[name], filters, rcvbuf)

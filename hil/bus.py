@@ -136,7 +136,7 @@ def ensure_vcan(channel: str, fd: bool) -> None:
                        f"run as root: {fix}")
 
 
-SOCKETCAN_RCVBUF = 16 * 1024 * 1024  # as the udp backend: a lagging reader must not lose frames
+RCVBUF = 16 * 1024 * 1024  # receive queue per socket (both backends): a lagging reader must not lose frames
 SO_RCVBUFFORCE, SO_MEMINFO, SK_MEMINFO_DROPS = 33, 55, 8
 _socketcan_cls: type | None = None
 
@@ -151,19 +151,20 @@ def socket_drops(sock: socket.socket) -> int:
 
 
 def _socketcan_class() -> type:
-    """python-can's SocketcanBus with a 16 MiB receive queue and `rx_dropped` (the kernel's
-    drop count, read with SO_MEMINFO, as the udp backend reports it). python-can's own
-    default queue (rmem_default, ~200 kB) holds only a few hundred frames and drops silently."""
+    """python-can's SocketcanBus with a large receive queue (`rcvbuf`, 16 MiB by default) and
+    `rx_dropped` (the kernel's drop count, read with SO_MEMINFO, as the udp backend reports
+    it). python-can's own default queue (rmem_default, ~200 kB) holds only a few hundred
+    frames and drops silently."""
     global _socketcan_cls
     if _socketcan_cls is None:
         from can.interfaces.socketcan import SocketcanBus
 
         class HilSocketcanBus(SocketcanBus):
-            def __init__(self, *args, **kwargs):
+            def __init__(self, *args, rcvbuf: int = RCVBUF, **kwargs):
                 super().__init__(*args, **kwargs)
                 for opt in (SO_RCVBUFFORCE, socket.SO_RCVBUF):  # FORCE needs CAP_NET_ADMIN
                     try:
-                        self.socket.setsockopt(socket.SOL_SOCKET, opt, SOCKETCAN_RCVBUF)
+                        self.socket.setsockopt(socket.SOL_SOCKET, opt, rcvbuf)
                         break
                     except OSError:
                         pass
@@ -176,17 +177,18 @@ def _socketcan_class() -> type:
     return _socketcan_cls
 
 
-def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None) -> can.BusABC:
+def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None, rcvbuf: int = RCVBUF) -> can.BusABC:
+    """`rcvbuf` sizes the kernel receive queue on our own backends (udp, socketcan)."""
     try:
         if rb.backend == "udp":
             return can.Bus(interface="hil_udp", channel=rb.channel, port=rb.port, fd=rb.fd,
-                           can_filters=can_filters)
+                           can_filters=can_filters, rcvbuf=rcvbuf)
         if rb.backend == "socketcan":
             if not kernel_has_af_can():
                 raise BusError(f"{rb.name} bus: this kernel has no SocketCAN (AF_CAN); use --bus udp "
                                "or run `hil doctor`")
             ensure_vcan(rb.channel, rb.fd)
-            return _socketcan_class()(channel=rb.channel, fd=rb.fd, can_filters=can_filters)
+            return _socketcan_class()(channel=rb.channel, fd=rb.fd, can_filters=can_filters, rcvbuf=rcvbuf)
         kw = {"bitrate": rb.bitrate}
         if rb.fd and rb.data_bitrate:
             kw.update(fd=True, data_bitrate=rb.data_bitrate)

@@ -133,8 +133,10 @@ class ControllerNode(Node):
             c = k & 0xFF
             for j in range(self.n):
                 # AccRef_j answers JointState_j: it carries that frame's counter, so each servo
-                # matches its own cycle even when the drives' cycles are offset (real drives)
-                self.bus.send(cc.acc_ref(j, float(out.acc_ref[j]), self.counter[j]))
+                # matches its own cycle even when the drives' cycles are offset (real drives).
+                # A joint not heard from yet gets none (realtime start-up): nothing to answer.
+                if self.counter[j] >= 0:
+                    self.bus.send(cc.acc_ref(j, float(out.acc_ref[j]), self.counter[j]))
             if out.q_cmd is not None:
                 for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd):
                     self.bus.send(m)

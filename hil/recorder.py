@@ -290,7 +290,9 @@ def run_attachments(spec: BenchSpec) -> dict[str, tuple[str, bytes]]:
 
 BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
-DRAIN_S = 1.0
+RCVBUF = 64 * 1024 * 1024  # per bus: about 14 s of the control bus (832 B a frame queued) if starved
+DRAIN_S = 1.0  # after stop, until the buses are quiet and at most this long (real drives never are)
+BACKLOG_S = 3.0  # or this long while a backlog from the run is still being worked through
 COUNT_S = 0.2  # then at most this long counting the frames left unrecorded
 
 
@@ -338,7 +340,9 @@ class RecorderNode(Node):
                 except OSError:
                     pass
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.bus = {name: self.spec.open(name) for name in ("control", "drive")}
+        # a large queue: under --rt the loop's SCHED_FIFO nodes come first, and on a loaded
+        # machine the recorder can fall seconds behind before it catches up
+        self.bus = {name: self.spec.open(name, rcvbuf=RCVBUF) for name in ("control", "drive")}
         self._buses += list(self.bus.values())
         self.rec = MCAPRecorder(self.path, {"control": self.spec.control, "drive": self.spec.drive},
                                 run_metadata(self.spec, self.spec.extra), run_attachments(self.spec))
@@ -400,10 +404,13 @@ class RecorderNode(Node):
                 frames = {n: s.frames for n, s in self.rec.stats.items()}
                 self.status.beat(state="recording", cycle=self.rec.last_tick or 0, frames=frames)
         # drain what the kernel still holds: until the buses are quiet, and at most DRAIN_S,
-        # since real drives keep streaming after the bench stops
-        quiet, t_end = 0, self.clock.now() + DRAIN_S
-        while quiet < 3 and self.clock.now() < t_end:
-            quiet = quiet + 1 if self._poll(0.02) == 0 else 0
+        # since real drives keep streaming after the bench stops; longer (BACKLOG_S) while
+        # polls still come back full, a backlog of the run itself
+        t0 = self.clock.now()
+        quiet, backlog = 0, True
+        while quiet < 3 and self.clock.now() < t0 + (BACKLOG_S if backlog else DRAIN_S):
+            n = self._poll(0.02)
+            quiet, backlog = (quiet + 1 if n == 0 else 0), n >= POLL_MAX
         # what a lagging recorder could not take in time is counted, never silently lost
         t_end = self.clock.now() + COUNT_S
         for name, b in self.bus.items():

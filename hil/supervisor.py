@@ -25,7 +25,7 @@ from hil.bench import BenchSpec
 from hil.errors import HilError
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
-RECORDER_GRACE_S = 5.0  # the recorder drains (at most 1.2 s) and finalizes; never cut that short
+RECORDER_GRACE_S = 5.0  # the recorder drains (at most 3.2 s) and finalizes; never cut that short
 
 
 def node_env() -> dict[str, str]:

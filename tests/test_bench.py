@@ -7,9 +7,12 @@ import signal
 import time
 from pathlib import Path
 
+import cantools
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from hil.analysis import decode_all
 from hil.analysis import load as load_log
 from tests.conftest import inspect_json, run_hil
 
@@ -116,6 +119,22 @@ def test_ctrl_c_leaves_a_finalized_log(tmp_path, bench):
     assert rep["cycles"] > 0
     assert not any("early" in w for w in rep["warnings"]), rep["warnings"]
     assert "bench_interrupted" in [e["event"] for e in rep["events"]]
+    assert_accrefs_answer_jointstates(Path(path))
+
+
+def assert_accrefs_answer_jointstates(path: Path) -> None:
+    """Realtime: every AccRef_j carries the counter of a JointState_j already on the bus (the
+    freshest the controller had, maybe a few old when it ran late), never one not yet sent."""
+    log = load_log(path)
+    db = cantools.database.load_string(log.attachments["control.dbc"].decode(), database_format="dbc")
+    for j in range(3):
+        js, acc = (db.get_message_by_name(f"{name}_J{j}") for name in ("JointState", "AccRef"))
+        fj, fa = log.buses["control"][js.frame_id], log.buses["control"][acc.frame_id]
+        cj, ca = decode_all(fj, js)["Counter"], decode_all(fa, acc)["Counter"]
+        last = np.searchsorted(fj.t, fa.t) - 1  # the newest JointState_j before each AccRef_j
+        assert (last >= 0).all(), f"AccRef_J{j} sent before any JointState_J{j}"
+        back = (cj[last] - ca) % 256  # how many JointStates ago the answered one was sent
+        assert (back < 128).all(), f"AccRef_J{j} answers a JointState_J{j} not yet sent"
 
 
 def test_dead_node_stops_the_bench_with_its_name(tmp_path, bench):
