@@ -71,21 +71,26 @@ def bench_cycles(path: Path) -> dict:
     ddb = cantools.database.load_string(log.attachments["drive.dbc"].decode(), database_format="dbc")
     events = {e["event"]: e for e in log.events}
     t0, n_cycles = events["schedule"]["t0_wall_ns"], int(events["done"]["cycle"])
+    enc = [log.buses["drive"][m.frame_id].t for m in ddb.messages
+           if m.name.endswith("Get_Encoder_Estimates") and m.frame_id in log.buses["drive"]]
+    # a sample goes out at or just after its deadline: floor finds its cycle
+    enc_cycle = [np.clip(np.floor((t - t0) / (T * 1e9)).astype(np.int64), 0, n_cycles - 1) for t in enc]
     sampled = np.ones(n_cycles, bool)
-    for e in log.events:
-        if e["event"] == "skipped" and e.get("node") == "emulator":
-            sampled[e["cycle"]:e["cycle"] + e["count"]] = False
+    skips = [e for e in log.events if e["event"] == "skipped" and e.get("node") == "emulator"]
+    for e in skips:
+        sampled[e["cycle"]:e["cycle"] + e["count"]] = False
+    if events["done"].get("skipped") and not skips:  # a log from before the "skipped" events
+        sampled[:] = False
+        for c in enc_cycle:
+            sampled[c] = True
     sched = np.flatnonzero(sampled)
     n = len(sched)
-    # a sample goes out at or just after its deadline: floor finds its cycle
     slot = np.full(n_cycles, -1)
     slot[sched] = np.arange(n)
     ts = np.full(n, np.nan)
-    for m in ddb.messages:
-        if m.name.endswith("Get_Encoder_Estimates") and m.frame_id in log.buses["drive"]:
-            t = log.buses["drive"][m.frame_id].t
-            i = slot[np.clip(np.floor((t - t0) / (T * 1e9)).astype(np.int64), 0, n_cycles - 1)]
-            ts[i[i >= 0]] = np.fmin(ts[i[i >= 0]], t[i >= 0])
+    for t, c in zip(enc, enc_cycle):
+        i = slot[c]
+        ts[i[i >= 0]] = np.fmin(ts[i[i >= 0]], t[i >= 0])
     done = np.full(n, -np.inf)
     for m in db.messages:
         if m.name.startswith("AccRef_J") and m.frame_id in log.buses["control"]:

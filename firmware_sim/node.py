@@ -17,7 +17,7 @@ from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from
 from hil.bench import BenchSpec
 from hil.codec import NODE_CONTROLLER, servo_node
 from hil.errors import DecodeError
-from hil.runtime import Node, drain, wait_for
+from hil.runtime import Node, drain, is_fresh, wait_for
 
 ROLE_SERVO = 2
 STATE_RUN, STATE_HOLD, STATE_FAULT = 1, 2, 3
@@ -126,8 +126,9 @@ class ServoNode(Node):
                                self.stop, on_other=self._on_control, idle=self._idle)
                 if got is None and not self.stop:
                     raise self.fault(f"no AccRef for cycle {k - 1} (lockstep timeout)")
-        else:
-            drain(self.control_bus, self._on_control)
+        else:  # AccRef(k) cannot come before our JointState(k): none can be queued behind (k-1)'s
+            drain(self.control_bus, self._on_control, until=lambda: self.acc_ref is not None
+                  and self.acc_ref[0] == want)
         if self.acc_ref is None or self.acc_ref[0] != want:
             self.stale += 1
             return None, False
@@ -137,6 +138,8 @@ class ServoNode(Node):
     def _freshest(self, enc, k: int):
         """Realtime: act on the newest encoder sample only. Older queued ones (a stall held us
         up) still advance the DOB and the cycle count, so counters stay aligned with samples."""
+        if is_fresh(enc, self.p.T):
+            return enc, k
         newer = []
         drain(self.drive_bus, lambda m: newer.append(m) if m.arbitration_id == self.id_enc else self._on_drive(m))
         for old in [enc, *newer][:-1]:

@@ -16,7 +16,7 @@ from hil.codec import NODE_CONTROLLER
 from hil.controller import Controller, ControllerInputs, ControllerState
 from hil.errors import DecodeError
 from hil.kinematics import Kinematics, load_model
-from hil.runtime import Node, drain
+from hil.runtime import Node, drain, is_fresh
 
 ROLE_CONTROLLER = 1
 STATE_ACTIVE = 1
@@ -106,7 +106,8 @@ class ControllerNode(Node):
             msg = self.bus.recv(timeout=min(left, 0.05))
             if msg is not None:
                 self._on_frame(msg)
-                drain(self.bus, self._on_frame)
+                if not is_fresh(msg, self.cfg.period_s):  # we are late: skip to the newest
+                    drain(self.bus, self._on_frame)
         k = max(self.kj)
         cutoff = self.clock.now() + 0.5 * self.cfg.period_s
         while not self.stop and min(self.kj) < k:

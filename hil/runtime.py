@@ -122,8 +122,11 @@ def wait_for(bus: can.BusABC, accept: Callable[[can.Message], bool], timeout_s: 
     return None
 
 
-def drain(bus: can.BusABC, handle: Callable[[can.Message], None], limit: int = 10_000) -> int:
-    """Handle every frame already queued, without blocking."""
+def drain(bus: can.BusABC, handle: Callable[[can.Message], None], limit: int = 10_000,
+          until: Callable[[], bool] | None = None) -> int:
+    """Handle every frame already queued, without blocking; or, with `until`, stop as soon as
+    it holds, which spares the poll that finds the queue empty (15 us in place on this VM: a
+    syscall and an exception) when the frame a loop waits for is the last one queued."""
     n = 0
     while n < limit:
         msg = bus.recv(timeout=0.0)
@@ -131,7 +134,15 @@ def drain(bus: can.BusABC, handle: Callable[[can.Message], None], limit: int = 1
             break
         handle(msg)
         n += 1
+        if until is not None and until():
+            break
     return n
+
+
+def is_fresh(msg: can.Message, period_s: float) -> bool:
+    """Received (kernel timestamp) less than half a period ago: nothing newer of a periodic
+    frame can be queued behind it, so there is no backlog to skip."""
+    return msg.timestamp > 0 and time.time() - msg.timestamp < 0.5 * period_s
 
 
 class Node:
