@@ -10,7 +10,8 @@ Five figures, each skipped with a reason when the log cannot support it:
    the controller, and the loop latency sample -> last AccRef of the cycle;
 5. bus load per bus in 10 ms windows, stacked by message family, with the 100 % line.
 
-Frames of one cycle are paired by their unwrapped 8-bit E2E counters, as `hil inspect` does.
+Frames of one cycle are paired by their unwrapped 8-bit E2E counters (in realtime logs with the
+frame times, so long losses do not mispair), as `hil inspect` does.
 The sample instant of cycle k is the first axis's k-th encoder estimate on the drive bus
 (as in `hil.analysis.inspect_log`). Nothing here reads the repo: DBCs, config and URDF come
 from the log's attachments. Figures are drawn on `matplotlib.figure.Figure` (Agg, no pyplot
@@ -26,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.analysis import (WINDOW_S, Frames, Log, decode_all, frame_bits, group_slot, load, paired,
-                          slot_signals, tool_states, unwrap)
+from hil.analysis import (WINDOW_S, Frames, Log, decode_all, frame_bits, group_slot, load, paired_cycles,
+                          slot_signals, tool_states)
 from hil.errors import HilError
 
 DPI = 150
@@ -116,7 +117,10 @@ class RunData:
                     m = None
                 fr = self.log.buses.get(bus, {}).get(m.frame_id) if m is not None else None
                 if fr is not None and len(fr.t):
-                    self._cache[key] = (fr, decode_all(fr, m))
+                    # realtime: the frame times resolve counter gaps longer than 8 bits (as inspect)
+                    realtime = self.log.meta.get("mode") != "lockstep"
+                    self._cache[key] = (fr, decode_all(fr, m, int(m.cycle_time * 1e6)
+                                                       if realtime and m.cycle_time else None))
         return self._cache[key]
 
     def grouped(self, base: str, j: int, first: str) -> tuple[Frames, dict[str, np.ndarray]] | None:
@@ -210,7 +214,7 @@ def fig_joints(rd: RunData):
         if mon is None:
             raise _Skip(f"{what}: no MonitorJoint frames (joint commands are only sent in "
                         "joint-space control)")
-        k, (iq, im) = paired(js[1]["Counter"], mon[1]["Counter"])
+        k, (iq, im) = paired_cycles(js[1].cycle, mon[1].cycle)
         if len(k) == 0:
             raise _Skip(f"{what}: JointState_J{j} and MonitorJoint share no cycle")
         series.append((name, k * rd.period, mon[1]["QCmd"][im], js[1]["Q"][iq]))
@@ -287,7 +291,7 @@ def fig_task(rd: RunData):
     if not js or any(x is None for x in js):
         raise _Skip(f"{what}: JointState frames missing for some joint")
     pin, model, data, fid, tool, note = _fk(rd, what)
-    k, idx = paired(task[1]["Counter"], *[x[1]["Counter"] for x in js])
+    k, idx = paired_cycles(task[1].cycle, *[x[1].cycle for x in js])
     if len(k) == 0:
         raise _Skip(f"{what}: MonitorTask and JointState share no cycle")
     it = idx[0]
@@ -368,7 +372,7 @@ def fig_dob(rd: RunData):
             raise _Skip(f"{what}: no SimTruth frames (real drives carry no ground truth)")
         if js is None:
             raise _Skip(f"{what}: no JointState_J{j} frames")
-        k, (iq, it) = paired(js[1]["Counter"], tr[1]["Counter"])
+        k, (iq, it) = paired_cycles(js[1].cycle, tr[1].cycle)
         if len(k) == 0:
             raise _Skip(f"{what}: JointState_J{j} and SimTruth share no cycle")
         series.append((name, k * rd.period, tr[1]["TauDis"][it], js[1]["TauDisHat"][iq]))
@@ -428,7 +432,7 @@ def latencies(rd: RunData, what: str = "latency histograms") -> tuple[dict[str, 
         js = rd.msg("control", f"JointState_J{j}")
         acc = rd.msg("control", f"AccRef_J{j}")
         if js is not None:
-            k = unwrap(js[1]["Counter"])
+            k = js[1].cycle
             ok = (k >= 0) & (k < len(ts))
             node[f"servo{j} ({rd.joints[j]})"] = js[0].t[ok] - ts[k[ok]]
             js_t.append(js)
@@ -438,12 +442,12 @@ def latencies(rd: RunData, what: str = "latency histograms") -> tuple[dict[str, 
         raise _Skip(f"{what}: no JointState or AccRef frames")
     loop = np.array([], dtype=np.int64)
     if acc_t:
-        k, idx = paired(*[a[1]["Counter"] for a in acc_t])
+        k, idx = paired_cycles(*[a[1].cycle for a in acc_t])
         last_acc = np.max(np.stack([a[0].t[i] for a, i in zip(acc_t, idx)]), axis=0)
         ok = k < len(ts)
         loop = last_acc[ok] - ts[k[ok]]
         if js_t and len(js_t) == len(acc_t):
-            _, idx2 = paired(*[a[1]["Counter"] for a in acc_t], *[x[1]["Counter"] for x in js_t])
+            _, idx2 = paired_cycles(*[a[1].cycle for a in acc_t], *[x[1].cycle for x in js_t])
             na = len(acc_t)
             la = np.max(np.stack([a[0].t[i] for a, i in zip(acc_t, idx2[:na])]), axis=0)
             lj = np.max(np.stack([x[0].t[i] for x, i in zip(js_t, idx2[na:])]), axis=0)
