@@ -19,6 +19,7 @@ from hil.bench import BenchSpec
 from hil.codec import NODE_RECORDER
 from hil.emulator import Axis, Plant, Sample
 from hil.kinematics import load_model
+from hil.rt import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 from hil.runtime import Node, drain, wait_for
 
 DRIVE_COMMANDS = ("Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque", "Estop", "Clear_Errors")
@@ -170,6 +171,9 @@ class EmulatorNode(Node):
         late_margin = 0.25 * T
         t0 = self.clock.now() + 0.002
         self.skipped = 0
+        # --rt: urgent (SCHED_FIFO 80) only from the sleep before a sample until it is sent
+        urgent = fifo_priority() if not self.spec.lockstep else None
+        calm = min(EMULATOR_BETWEEN_SAMPLES, urgent) if urgent else None
         self.status.event("schedule", t0_wall_ns=time.time_ns() + 2_000_000, period_s=T)
         k = 0
         truth = None  # ground truth of the last period, sent after the next sample
@@ -192,10 +196,14 @@ class EmulatorNode(Node):
                 if k >= n:
                     break
                 self.cycle = k
+                if urgent:
+                    set_fifo_priority(urgent)
                 self.clock.sleep_until(t0 + k * T, busy)
             for a in self.axes:
                 a.torque_seen = False
             sample = self._send_sample(k)
+            if calm:
+                set_fifo_priority(calm)
             if self.spec.lockstep:
                 if truth is not None:
                     self._send_truth(*truth)

@@ -15,7 +15,25 @@ import os
 # flat out catching up and push the realtime class into the kernel's RT throttling (seen:
 # a 410 ms stall of the whole loop). Starved, it drops frames instead, and they are counted.
 PRIORITY = {"emulator": 80, "servo": 70, "controller": 60}
+# The emulator's work between samples (ground truth, torque collection, the plant step) has
+# until the next sample, the loop's chain (servos, controller) has until the same deadline
+# with far less slack: that work yields to the chain, and only the sample itself is urgent.
+EMULATOR_BETWEEN_SAMPLES = 55
 MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def fifo_priority() -> int | None:
+    """This process's SCHED_FIFO priority, None when it is not SCHED_FIFO."""
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            return os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        pass
+    return None
+
+
+def set_fifo_priority(prio: int) -> None:
+    os.sched_setparam(0, os.sched_param(prio))
 
 
 def apply_rt(role: str, cpus: set[int] | None = None) -> dict[str, str]:
