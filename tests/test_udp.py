@@ -74,3 +74,39 @@ print(" ".join(got))
 def test_rejects_non_multicast_channel():
     with pytest.raises(can.CanInitializationError):
         can.Bus(interface="hil_udp", channel="10.0.0.1", port=45004)
+
+
+def test_bulk_receive_gives_what_recv_gives():
+    """recv_frames (the recorder's path) and recv see the same frames, fields and kernel
+    receive times; a bus's own frames are skipped by both."""
+    out = _run_in_netns("""
+import can, json, time
+from hil.recorder import queued_frames
+a, b, c = (can.Bus(interface="hil_udp", channel="239.74.163.54", port=45005) for _ in range(3))
+msgs = [can.Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE, data=bytes(range(64)), is_extended_id=True, is_fd=True,
+                    bitrate_switch=True),
+        can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False, is_fd=True, bitrate_switch=False)]
+for m in msgs:
+    a.send(m)
+c.send(can.Message(arbitration_id=0x55, data=b"x"))  # c's own: b gets it, c does not
+time.sleep(0.05)
+slow = []
+while (m := b.recv(timeout=0.0)) is not None:
+    slow.append((m.timestamp * 1e9, m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch,
+                 bytes(m.data).hex()))
+bulk = [(t, i, e, f, s, d.hex()) for t, i, e, f, s, d in queued_frames(c, 100)]
+print(json.dumps({"slow": slow, "bulk": bulk, "left": len(c.recv_frames(100))}))
+for x in (a, b, c):
+    x.shutdown()
+""")
+    import json
+
+    got = json.loads(out)
+    slow, bulk = got["slow"], got["bulk"]
+    assert [f[1] for f in slow] == [0x123, 0x1ABCDE, 0x7FF, 0x55]
+    assert [f[1:] for f in bulk] == [f[1:] for f in slow[:3]]  # c skipped its own 0x55
+    assert bulk[1][1:] == [0x1ABCDE, True, True, True, bytes(range(64)).hex()]
+    # one kernel timestamp per datagram (taken before it is cloned to each socket)
+    assert all(abs(x[0] - y[0]) < 1e3 for x, y in zip(bulk, slow))
+    assert got["left"] == 0
