@@ -322,6 +322,7 @@ class RecorderNode(Node):
         super().__init__(**kw)
         self.spec, self.path = spec, path
         self.events_in = events_in
+        self._events_buf = b""
         self.rec: MCAPRecorder | None = None
 
     def configure(self) -> None:
@@ -367,16 +368,23 @@ class RecorderNode(Node):
                     record(name, *frame)
                 n += len(frames)
             else:
-                line = self.events_in.readline()
-                if not line:
-                    self.events_in = None
-                    continue
-                try:
-                    ev = json.loads(line)
-                    self.rec.event(ev.pop("event", "event"), **ev)
-                except (ValueError, AttributeError):
-                    pass
+                self._read_events()
         return n
+
+    def _read_events(self) -> None:
+        """Every event line the supervisor has written so far. Read from the raw pipe, not with
+        readline(): a buffered reader would keep lines that select() then never reports, and
+        at stop they would be lost."""
+        chunk = os.read(self.events_in.fileno(), 65536)
+        if not chunk:
+            self.events_in = None
+        *lines, self._events_buf = (self._events_buf + chunk).split(b"\n")
+        for line in lines:
+            try:
+                ev = json.loads(line)
+                self.rec.event(ev.pop("event", "event"), **ev)
+            except (ValueError, AttributeError):
+                pass
 
     def _progress(self) -> None:
         """NodeStatus with the last SimTick cycle recorded: lockstep backpressure for the emulator."""
