@@ -70,6 +70,9 @@ def bench_cycles(path: Path) -> dict:
     db = cantools.database.load_string(log.attachments["control.dbc"].decode(), database_format="dbc")
     ddb = cantools.database.load_string(log.attachments["drive.dbc"].decode(), database_format="dbc")
     events = {e["event"]: e for e in log.events}
+    missing = [name for name in ("schedule", "done") if name not in events]
+    if missing:
+        raise SystemExit(f"{path}: no emulator {' or '.join(missing)} event in the log; cannot judge the run")
     t0, n_cycles = events["schedule"]["t0_wall_ns"], int(events["done"]["cycle"])
     enc = [log.buses["drive"][m.frame_id].t for m in ddb.messages
            if m.name.endswith("Get_Encoder_Estimates") and m.frame_id in log.buses["drive"]]
