@@ -93,7 +93,8 @@ def bench_cycles(path: Path) -> dict:
     ts = np.full(n, np.nan)
     for t, c in zip(enc, enc_cycle):
         i = slot[c]
-        ts[i[i >= 0]] = np.fmin(ts[i[i >= 0]], t[i >= 0])
+        ok = i >= 0  # not in a skipped cycle
+        ts[i[ok]] = np.fmin(ts[i[ok]], t[ok])
     done = np.full(n, -np.inf)
     for m in db.messages:
         if m.name.startswith("AccRef_J") and m.frame_id in log.buses["control"]:

@@ -118,9 +118,6 @@ class PackedBatch:
         self.n += 1
         self.t_last = t
 
-    def __len__(self) -> int:
-        return self.n
-
     def take(self) -> tuple[int, bytes]:
         parts = [b"HPK2", struct.pack("<I", len(self.blocks))]
         for (fid, flags, length), (ts, payload) in self.blocks.items():
@@ -137,6 +134,13 @@ class BusStats:
     unknown: int = 0
     kernel_dropped: int = 0
     unrecorded_at_stop: int = 0  # still queued when the final drain ended (a lagging recorder)
+
+
+def frame_of(msg: can.Message) -> tuple[int, int, bool, bool, bool, bytes]:
+    """A can.Message as `record_frame` takes it: (receive time ns, id, extended, FD, BRS, data);
+    a message without a receive time is stamped now."""
+    t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+    return t, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch, bytes(msg.data)
 
 
 class MCAPRecorder(can.Listener):
@@ -191,9 +195,7 @@ class MCAPRecorder(can.Listener):
         return foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._ctx).base
 
     def record(self, bus_name: str, msg: can.Message) -> None:
-        t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
-        self.record_frame(bus_name, t, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
-                          bytes(msg.data))
+        self.record_frame(bus_name, *frame_of(msg))
 
     def record_frame(self, bus_name: str, t: int, frame_id: int, is_extended: bool, is_fd: bool, brs: bool,
                      data: bytes) -> None:
@@ -226,7 +228,7 @@ class MCAPRecorder(can.Listener):
             self.last_tick = int(values[tick_at])
 
     def _flush_packed(self, bus_name: str) -> None:
-        if len(self._batch[bus_name]):
+        if self._batch[bus_name].n:
             t_last, payload = self._batch[bus_name].take()
             self._packed[bus_name].log(payload, log_time=t_last)
 
@@ -307,8 +309,7 @@ def queued_frames(bus: can.BusABC, limit: int) -> list[tuple[int, int, bool, boo
         msg = bus.recv(timeout=0.0)
         if msg is None:
             break
-        out.append((int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns(), msg.arbitration_id,
-                    msg.is_extended_id, msg.is_fd, msg.bitrate_switch, bytes(msg.data)))
+        out.append(frame_of(msg))
     return out
 
 
@@ -328,7 +329,7 @@ class RecorderNode(Node):
     def configure(self) -> None:
         # Off the control loop's CPU: the recorder runs only when a core would idle
         # (SCHED_IDLE; nice 19 where that is refused). It is off the critical path, the
-        # kernel buffers (16 MiB a bus) absorb its lag, lockstep backpressure bounds it, and a
+        # kernel buffers (RCVBUF a bus) absorb its lag, lockstep backpressure bounds it, and a
         # kernel drop would still be counted (SO_RXQ_OVFL) and reported. With --rt the loop's
         # SCHED_FIFO nodes preempt it anyway, and SCHED_IDLE would let any other busy process
         # on the machine starve it: it stays a normal process then (see hil.rt).
