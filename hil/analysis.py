@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.codec import crc8_j1850
+from hil.protocol.codec import crc8_j1850
 from hil.errors import HilError
 
 WINDOW_S = 0.010  # bus-load window, as CANoe's and canbusload's peak load

@@ -95,9 +95,9 @@ def up(
     junit: Annotated[Optional[Path], typer.Option("--junit", help="with --check: JUnit XML here")] = None,
 ) -> None:
     """Start the whole bench, show live status, stop cleanly at the end or on Ctrl-C."""
-    from hil.bench import BenchSpec
+    from hil.runtime.spec import BenchSpec
     from hil.kinematics import check_robot
-    from hil.supervisor import Supervisor
+    from hil.runtime.supervisor import Supervisor
 
     try:
         cfg = _load(scenario, duration, seed)
@@ -147,7 +147,7 @@ def up(
 
 def _check_log(log: Path, limits: Path | None, junit: Path | None, to_stderr: bool = False) -> int:
     from hil.analysis import inspect_log
-    from hil.check import check_report, limits_for, write_junit
+    from hil.tools.check import check_report, limits_for, write_junit
 
     try:
         report = inspect_log(log)
@@ -180,29 +180,29 @@ def node(
     rt: Annotated[bool, typer.Option("--rt", help="SCHED_FIFO, locked memory where permitted")] = False,
 ) -> None:
     """Run one bench process alone (the building block of `hil up`)."""
-    from hil.bench import BenchSpec
+    from hil.runtime.spec import BenchSpec
 
     try:
         cfg = _load(scenario, duration, seed)
         spec = BenchSpec.build(cfg, _bus_specs(bus), lockstep=lockstep, dob=not no_dob,
                                torque_enabled=not no_torque)
         if role == "recorder":
-            from hil.recorder import RecorderNode, _stdin_or_none
+            from hil.recorder.node import RecorderNode, _stdin_or_none
 
             n = RecorderNode(spec, out or Path("logs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap",
                              events_in=_stdin_or_none())
         elif role == "emulator":
-            from hil.emulator_node import EmulatorNode
+            from hil.emulator.node import EmulatorNode
 
             n = EmulatorNode(spec, free_run=free_run)
         elif role == "servo":
-            from firmware_sim.node import ServoNode
+            from hil.servo.node import ServoNode
 
             if joint is None or not 0 <= joint < cfg.n_joints:
                 raise HilError(f"servo needs --joint 0..{cfg.n_joints - 1}")
             n = ServoNode(spec, joint)
         elif role == "controller":
-            from hil.controller_node import ControllerNode
+            from hil.controller.node import ControllerNode
 
             n = ControllerNode(spec)
         else:
@@ -255,7 +255,7 @@ def plot(
 ) -> None:
     """PNG figures of a run: joint tracking (Fig. 15), task path (Fig. 16), DOB estimate,
     latency histograms and bus load."""
-    from hil.plot import plot_log
+    from hil.tools.plot import plot_log
 
     try:
         paths, skipped = plot_log(log, out)
@@ -275,7 +275,7 @@ def export(
     bus: Annotated[str, typer.Option("--bus", help="control | drive | all")] = "all",
 ) -> None:
     """Write the log's raw frames with python-can's writers, for can-utils, CANoe and SavvyCAN."""
-    from hil.export import export_log
+    from hil.tools.export import export_log
 
     try:
         n = export_log(log, fmt, out, bus)
@@ -287,7 +287,7 @@ def export(
 @app.command()
 def doctor() -> None:
     """Check this machine for the bench: SocketCAN, vcan, permissions, interfaces, realtime."""
-    from hil.doctor import diagnose, exit_code
+    from hil.tools.doctor import diagnose, exit_code
 
     checks = diagnose()
     for c in checks:

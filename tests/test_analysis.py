@@ -82,8 +82,8 @@ def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, no
     (each a dict with t (ns), bus, msg, name, k) before it is recorded in time order."""
     node_status_every = node_status_every or node_status_period()
     from hil import config
-    from hil.bench import BenchSpec
-    from hil.recorder import MCAPRecorder, run_attachments, run_metadata
+    from hil.runtime.spec import BenchSpec
+    from hil.recorder.writer import MCAPRecorder, run_attachments, run_metadata
 
     cfg, _ = config.load("paper-fig15")
     cfg.duration_s = n * T
@@ -141,7 +141,7 @@ CORRUPT_K = 300  # JointState_J0 of this cycle gets a flipped byte
 
 def plant_faults(frames: list[dict]) -> None:
     from hil import config
-    from hil.bench import BenchSpec
+    from hil.runtime.spec import BenchSpec
 
     frames.remove(find(frames, "AccRef_J1", 200))  # a counter gap
     bad = find(frames, "JointState_J0", CORRUPT_K)["msg"]
@@ -450,7 +450,7 @@ def test_pairing_and_counters_against_np_unique():
 
 
 def test_crc_two_bytes_a_step_against_the_codec():
-    from hil.codec import crc8_j1850
+    from hil.protocol.codec import crc8_j1850
 
     rng = np.random.default_rng(6)
     for width in (2, 8, 12, 20, 63, 64):

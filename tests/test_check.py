@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hil.check import CheckResult, check_report, limits_for, write_junit
+from hil.tools.check import CheckResult, check_report, limits_for, write_junit
 from hil.errors import ConfigError, HilError
 from tests.conftest import run_hil
 

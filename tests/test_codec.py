@@ -8,7 +8,7 @@ import cantools
 import pytest
 from crccheck.crc import Crc8SaeJ1850
 
-from hil.codec import (ControlCodec, DriveCodec, crc8_j1850, dbc_text, resolve_control_db,
+from hil.protocol.codec import (ControlCodec, DriveCodec, crc8_j1850, dbc_text, resolve_control_db,
                        resolve_drive_db)
 from hil.errors import CrcError, DecodeError, EncodeError, ParseError
 
@@ -121,7 +121,7 @@ def test_compiled_layouts_agree_with_cantools(cc, dc):
     """The struct-compiled codec against cantools' own encode/decode, on every message."""
     import random
 
-    from hil.codec import CompiledLayout
+    from hil.protocol.codec import CompiledLayout
 
     rnd = random.Random(3)
     for codec in (cc, dc):

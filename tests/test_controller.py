@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hil import config
-from hil.controller import Controller, ControllerInputs, ControllerState
+from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.kinematics import Kinematics, load_model
 from hil.trajectory import quintic
 

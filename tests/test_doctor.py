@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from hil import bus as busmod
-from hil import doctor
-from hil.doctor import Check, can_interfaces, check_backends, check_interfaces, check_vcan_module, exit_code
+from hil.transport import bus as busmod
+from hil.tools import doctor
+from hil.tools.doctor import Check, can_interfaces, check_backends, check_interfaces, check_vcan_module, exit_code
 
 
 def by_name(checks: list[Check]) -> dict[str, Check]:

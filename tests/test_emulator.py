@@ -18,11 +18,11 @@ from firmware_sim.odrive import (AXIS_ERROR_ESTOP_REQUESTED, AXIS_STATE_CLOSED_L
                                  CONTROL_MODE_TORQUE)
 from firmware_sim.servo import ServoParams, joint_from_encoder, motor_torque
 from hil import config
-from hil.bench import BenchSpec
-from hil.emulator import Axis, Plant
-from hil.emulator_node import EmulatorNode
+from hil.runtime.spec import BenchSpec
+from hil.emulator.plant import Axis, Plant
+from hil.emulator.node import EmulatorNode
 from hil.kinematics import load_model
-from hil.runtime import Clock, Status, StopFlag
+from hil.runtime.lifecycle import Clock, Status, StopFlag
 
 L1, L2 = 0.40, 0.35  # arm3 upper arm and forearm
 G0 = 9.81

@@ -29,7 +29,7 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.errors import HilError
-from hil.export import FORMATS, export_log, interface_names
+from hil.tools.export import FORMATS, export_log, interface_names
 from tests.conftest import run_hil
 
 pytestmark = pytest.mark.multiprocess
@@ -214,7 +214,7 @@ def test_interface_names():
 
 
 def test_progress_bar_only_on_a_tty(log, raw, tmp_path, monkeypatch):
-    import hil.export as ex
+    import hil.tools.export as ex
 
     class Tty(io.StringIO):
         def isatty(self) -> bool:

@@ -12,7 +12,7 @@ from mcap.writer import Writer
 from hil.analysis import load
 from hil.errors import HilError
 from hil.analysis import paired
-from hil.plot import RunData, _fk, _Skip, nice_unit, plot_log, render
+from hil.tools.plot import RunData, _fk, _Skip, nice_unit, plot_log, render
 from tests.conftest import run_hil
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -8,9 +8,9 @@ import os
 
 from hil import config
 from hil.analysis import load
-from hil.bench import BenchSpec
-from hil.recorder import RecorderNode
-from hil.runtime import Status, StopFlag
+from hil.runtime.spec import BenchSpec
+from hil.recorder.node import RecorderNode
+from hil.runtime.lifecycle import Status, StopFlag
 
 
 def test_every_event_written_at_once_is_recorded(tmp_path):

@@ -6,7 +6,7 @@ import time
 
 import can
 
-from hil.runtime import drain, is_fresh
+from hil.runtime.lifecycle import drain, is_fresh
 
 
 def _pair(channel: str) -> tuple[can.BusABC, can.BusABC]:

@@ -81,7 +81,7 @@ def test_bulk_receive_gives_what_recv_gives():
     receive times; a bus's own frames are skipped by both."""
     out = _run_in_netns("""
 import can, json, time
-from hil.recorder import queued_frames
+from hil.recorder.node import queued_frames
 a, b, c = (can.Bus(interface="hil_udp", channel="239.74.163.54", port=45005) for _ in range(3))
 msgs = [can.Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=False),
         can.Message(arbitration_id=0x1ABCDE, data=bytes(range(64)), is_extended_id=True, is_fd=True,

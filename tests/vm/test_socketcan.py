@@ -129,7 +129,7 @@ def side_jobs(res):
 # raised for TCG: 60 s for a node to start (a node needs 20-60 s to import its stack here,
 # more on a loaded host), and 0.8 s from SIGTERM to SIGKILL (the recorder, which runs at
 # SCHED_IDLE, is still catching up when the bench stops and was killed before finalizing).
-UP = [sys.executable, "-c", "import sys, hil.supervisor as s\n"
+UP = [sys.executable, "-c", "import sys, hil.runtime.supervisor as s\n"
       "f = s.Supervisor._wait_ready\n"
       "if f.__defaults__ == (60.0,): f.__defaults__ = (900.0,)\n"
       "s.STOP_GRACE_S = max(s.STOP_GRACE_S, 120.0)\n"
@@ -234,7 +234,7 @@ def _():
 @step("drops")
 def _():
     # hil's socketcan bus: a 16 MiB receive queue, and kernel drops counted (SO_MEMINFO).
-    import hil.bus as hb
+    import hil.transport.bus as hb
     from hil.config import BusConfig
     rb = hb.resolve("drive", BusConfig(channel="vcan1", udp_port=50000), "socketcan")
     big = hb.open_bus(rb)
@@ -253,7 +253,7 @@ def _():
 @step("bring_up")
 def _():
     # An existing but down vcan: open_bus brings it up rather than failing on send.
-    import hil.bus as hb
+    import hil.transport.bus as hb
     subprocess.run(["ip", "link", "set", "vcan1", "down"], check=True)
     down = int(Path("/sys/class/net/vcan1/flags").read_text(), 16) & 1
     hb.ensure_vcan("vcan1", False)
@@ -497,7 +497,7 @@ def test_open_bus_brings_a_down_vcan_up(vm):
 @pytest.fixture
 def fake_ip(monkeypatch):
     """ensure_vcan against a fake `ip` that fails like iproute2 without CAP_NET_ADMIN."""
-    import hil.bus as hb
+    import hil.transport.bus as hb
 
     calls: list[list[str]] = []
 
@@ -523,14 +523,14 @@ def test_ensure_vcan_eperm_names_the_ip_link_commands_even_as_root(fake_ip):
 
 
 def test_ensure_vcan_classic_bus_gets_mtu_16():
-    from hil.bus import vcan_commands
+    from hil.transport.bus import vcan_commands
 
     assert "ip link set vcan1 mtu 16" in vcan_commands("vcan1", False)
     assert "ip link set vcan0 mtu 72" in vcan_commands("vcan0", True)
 
 
 def test_ensure_vcan_without_iproute2(monkeypatch):
-    import hil.bus as hb
+    import hil.transport.bus as hb
 
     monkeypatch.setattr(hb, "_tool", lambda name: None)
     with pytest.raises(hb.BusError, match=r"`ip` \(iproute2\) is not installed.*sudo ip link add dev vcan96"):

@@ -1,7 +1,7 @@
 """The one place that turns a bus spec into a `can.BusABC`.
 
 Specs: `socketcan` (vcanN created when missing and permitted; kernel receive filters),
-`udp` (python-can's udp_multicast format pinned to loopback, see `hil.udp`), `auto`
+`udp` (python-can's udp_multicast format pinned to loopback, see `hil.transport.udp`), `auto`
 (socketcan where the kernel has AF_CAN, else udp), or any python-can interface as
 `INTERFACE[:CHANNEL]` (`pcan:PCAN_USBBUS1`, `socketcan:can0`, `slcan:/dev/ttyACM0`).
 """

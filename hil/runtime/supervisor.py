@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from hil.bench import BenchSpec
+from hil.runtime.spec import BenchSpec
 from hil.errors import HilError
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s

@@ -15,12 +15,12 @@ import time
 import numpy as np
 
 from hil import config as config_mod
-from hil.bench import BenchSpec
-from hil.codec import NODE_RECORDER
-from hil.emulator import Axis, Plant, Sample
+from hil.runtime.spec import BenchSpec
+from hil.protocol.codec import NODE_RECORDER
+from hil.emulator.plant import Axis, Plant, Sample
 from hil.kinematics import load_model
-from hil.rt import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
-from hil.runtime import Node, drain, wait_for
+from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
+from hil.runtime.lifecycle import Node, drain, wait_for
 
 DRIVE_COMMANDS = ("Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque", "Estop", "Clear_Errors")
 RECORDER_WINDOW = 400  # lockstep: cycles the emulator may run ahead of the recorder

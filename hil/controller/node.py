@@ -11,12 +11,12 @@ from __future__ import annotations
 import numpy as np
 
 from hil import config as config_mod
-from hil.bench import BenchSpec
-from hil.codec import NODE_CONTROLLER
-from hil.controller import Controller, ControllerInputs, ControllerState
+from hil.runtime.spec import BenchSpec
+from hil.protocol.codec import NODE_CONTROLLER
+from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.errors import DecodeError
 from hil.kinematics import Kinematics, load_model
-from hil.runtime import Node, drain, is_fresh
+from hil.runtime.lifecycle import Node, drain, is_fresh
 
 ROLE_CONTROLLER = 1
 STATE_ACTIVE = 1

@@ -21,7 +21,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from hil import bus as busmod
+from hil.transport import bus as busmod
 
 CAN_ARPHRD = 280  # ARPHRD_CAN in /sys/class/net/<if>/type
 CAN_MTU, CANFD_MTU = 16, 72
@@ -302,7 +302,7 @@ def probe_udp(timeout: float = 2.0) -> str:
 
 def check_backends(auto_socketcan: bool, socketcan_ready: bool, socketcan_why: str,
                    udp_err: str) -> list[Check]:
-    """`auto_socketcan`: what `auto` picks, i.e. hil.bus.kernel_has_af_can()."""
+    """`auto_socketcan`: what `auto` picks, i.e. hil.transport.bus.kernel_has_af_can()."""
     udp_ok = not udp_err
     bench_runs = socketcan_ready or udp_ok
     if udp_ok:

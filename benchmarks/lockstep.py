@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Lockstep speed of the bench, next to a bare transport chain measured in the same run.
 
-    python bench/lockstep.py [--duration S] [--repeat N] [--rt]
+    python benchmarks/lockstep.py [--duration S] [--repeat N] [--rt]
 
 The bench: `hil up paper-fig15 --lockstep --bus udp` with 3 joints and the recorder on;
 its rate is taken from the log (SimTick timestamps, first to last), so process start-up
@@ -19,16 +19,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-# bench/inspect.py shadows the stdlib's `inspect`: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-
 import argparse
 import json
 import multiprocessing as mp
 import os
-import subprocess  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
+import subprocess
+import tempfile
+import time
 
 import can
 
@@ -64,7 +61,7 @@ def _msg(i, n, fd=True):
 
 def _rt(role, rt):
     if rt:
-        from hil.rt import apply_rt
+        from hil.runtime.realtime import apply_rt
 
         apply_rt(role)
 
@@ -119,7 +116,7 @@ def _bare_controller(cycles, ready, go, rt):
 
 def _bare_recorder(stop, ready, rt):
     """Receive-only, scheduled and polling as the bench's recorder does."""
-    from hil.recorder import BATCH_S
+    from hil.recorder.node import BATCH_S
 
     if not rt:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))

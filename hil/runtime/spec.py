@@ -8,8 +8,8 @@ from functools import cached_property
 
 import can
 
-from hil import bus as busmod
-from hil import codec
+from hil.transport import bus as busmod
+from hil.protocol import codec
 from hil.config import Config
 from hil.errors import BusError
 

@@ -14,10 +14,10 @@ from __future__ import annotations
 from firmware_sim.odrive import SHUTDOWN_COMMANDS, Bringup, Heartbeat, Phase
 from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from_encoder, motor_torque,
                                 servo_skip, servo_step)
-from hil.bench import BenchSpec
-from hil.codec import NODE_CONTROLLER, servo_node
+from hil.runtime.spec import BenchSpec
+from hil.protocol.codec import NODE_CONTROLLER, servo_node
 from hil.errors import DecodeError
-from hil.runtime import Node, drain, is_fresh, wait_for
+from hil.runtime.lifecycle import Node, drain, is_fresh, wait_for
 
 ROLE_SERVO = 2
 STATE_RUN, STATE_HOLD, STATE_FAULT = 1, 2, 3

@@ -190,7 +190,7 @@ class Node:
         try:
             self.configure()
             if self.rt:
-                from hil.rt import apply_rt
+                from hil.runtime.realtime import apply_rt
 
                 self.status.event("rt", **apply_rt(self.role, self.rt_cpus))
             # everything built so far (models, DBCs, codecs) lives for the whole run: keep it out

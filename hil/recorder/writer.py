@@ -11,23 +11,20 @@ contract, see DESIGN.md):
   end, `hil.stats` (frames per bus, corrupt frames, kernel drop counts);
 - attachments: the resolved DBC files, the resolved config and the URDF.
 
-`MCAPRecorder` is a `can.Listener`. The file is finalized on every stop path.
+`MCAPRecorder` is a `can.Listener`. The file is finalized on every stop path. The
+process that feeds it is `hil.recorder.node`.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import platform
-import select
 import struct
-import sys
 import time
 from array import array
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
 
 import can
 import foxglove
@@ -35,10 +32,9 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from hil import __version__
 from hil import config as config_mod
-from hil.bench import BenchSpec
-from hil.codec import NODE_RECORDER, _Codec, dbc_text
 from hil.errors import DecodeError
-from hil.runtime import Node
+from hil.protocol.codec import _Codec, dbc_text
+from hil.runtime.spec import BenchSpec
 
 RAW_SCHEMA = {
     "type": "object",
@@ -288,154 +284,3 @@ def run_attachments(spec: BenchSpec) -> dict[str, tuple[str, bytes]]:
         "config.yaml": ("application/yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False).encode()),
         "robot.urdf": ("application/xml", config_mod.urdf_path(cfg).read_bytes()),
     }
-
-
-BATCH_S = 0.002
-POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
-RCVBUF = 64 * 1024 * 1024  # per bus: about 14 s of the control bus (832 B a frame queued) if starved
-DRAIN_S = 1.0  # after stop, until the buses are quiet and at most this long (real drives never are)
-BACKLOG_S = 3.0  # or this long while a backlog from the run is still being worked through
-COUNT_S = 0.2  # then at most this long counting the frames left unrecorded
-
-
-def queued_frames(bus: can.BusABC, limit: int) -> list[tuple[int, int, bool, bool, bool, bytes]]:
-    """Up to `limit` frames already queued, as `LoopbackUdpBus.recv_frames` gives them: in bulk
-    where the backend can (hil_udp), else one can.Message at a time."""
-    bulk = getattr(bus, "recv_frames", None)
-    if bulk is not None:
-        return bulk(limit)
-    out = []
-    while len(out) < limit:
-        msg = bus.recv(timeout=0.0)
-        if msg is None:
-            break
-        out.append(frame_of(msg))
-    return out
-
-
-class RecorderNode(Node):
-    """The recorder process. Reads both buses (and events on stdin) until stopped, then
-    drains what the kernel still holds and finalizes the file."""
-
-    name = "recorder"
-
-    def __init__(self, spec: BenchSpec, path: Path, events_in: IO[str] | None = None, **kw):
-        super().__init__(**kw)
-        self.spec, self.path = spec, path
-        self.events_in = events_in
-        self._events_buf = b""
-        self.rec: MCAPRecorder | None = None
-
-    def configure(self) -> None:
-        # Off the control loop's CPU: the recorder runs only when a core would idle
-        # (SCHED_IDLE; nice 19 where that is refused). It is off the critical path, the
-        # kernel buffers (RCVBUF a bus) absorb its lag, lockstep backpressure bounds it, and a
-        # kernel drop would still be counted (SO_RXQ_OVFL) and reported. With --rt the loop's
-        # SCHED_FIFO nodes preempt it anyway, and SCHED_IDLE would let any other busy process
-        # on the machine starve it: it stays a normal process then (see hil.rt).
-        if not self.rt:
-            try:
-                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-            except (OSError, AttributeError):
-                try:
-                    os.nice(19)
-                except OSError:
-                    pass
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        # a large queue: under --rt the loop's SCHED_FIFO nodes come first, and on a loaded
-        # machine the recorder can fall seconds behind before it catches up
-        self.bus = {name: self.spec.open(name, rcvbuf=RCVBUF) for name in ("control", "drive")}
-        self._buses += list(self.bus.values())
-        self.rec = MCAPRecorder(self.path, {"control": self.spec.control, "drive": self.spec.drive},
-                                run_metadata(self.spec, self.spec.extra), run_attachments(self.spec))
-        self.rec.event("start", node="recorder", message=str(self.path))
-        self.status_counter = 0
-        self._fds = {b.fileno(): (name, b) for name, b in self.bus.items()}
-
-    def _poll(self, timeout: float) -> int:
-        fds = list(self._fds)
-        if self.events_in is not None:
-            fds.append(self.events_in.fileno())
-        ready, _, _ = select.select(fds, [], [], timeout)
-        n = 0
-        for fd in ready:
-            if fd in self._fds:
-                name, b = self._fds[fd]
-                # bounded, so a recorder that falls behind still beats its heartbeat; what
-                # it cannot take stays queued (and a kernel drop would be counted)
-                frames = queued_frames(b, POLL_MAX)
-                record = self.rec.record_frame
-                for frame in frames:
-                    record(name, *frame)
-                n += len(frames)
-            else:
-                self._read_events()
-        return n
-
-    def _read_events(self) -> None:
-        """Every event line the supervisor has written so far. Read from the raw pipe, not with
-        readline(): a buffered reader would keep lines that select() then never reports, and
-        at stop they would be lost."""
-        chunk = os.read(self.events_in.fileno(), 65536)
-        if not chunk:
-            self.events_in = None
-        *lines, self._events_buf = (self._events_buf + chunk).split(b"\n")
-        for line in lines:
-            try:
-                ev = json.loads(line)
-                self.rec.event(ev.pop("event", "event"), **ev)
-            except (ValueError, AttributeError):
-                pass
-
-    def _progress(self) -> None:
-        """NodeStatus with the last SimTick cycle recorded: lockstep backpressure for the emulator."""
-        self.status_counter += 1
-        tick = self.rec.last_tick if self.rec.last_tick is not None else 0
-        msg = self.spec.control.node_status(NODE_RECORDER, 4, 1, tick, 0, 0, self.status_counter)
-        self.bus["control"].send(msg)
-        # a socket does not receive its own frames: record this one as sent, so the log holds
-        # every frame on the bus (candump, beside the bench, sees it too)
-        msg.timestamp = time.time()
-        self.rec.record("control", msg)
-
-    def run(self) -> None:
-        t_beat = 0.0
-        while not self.stop:
-            # Poll on a timer, never block on the buses: a frame that wakes a sleeping reader
-            # makes its sender pay for the wake-up (20-50 us on this VM, in the control loop).
-            # Frames wait in the kernel meanwhile, with their kernel timestamps.
-            if self._poll(0.0) < POLL_MAX:  # caught up: let the next batch gather
-                time.sleep(BATCH_S)
-            now = self.clock.now()
-            if now - t_beat >= 0.01:  # NodeStatus every 10 ms, as the DBC's cycle time says
-                t_beat = now
-                self._progress()
-                frames = {n: s.frames for n, s in self.rec.stats.items()}
-                self.status.beat(state="recording", cycle=self.rec.last_tick or 0, frames=frames)
-        # drain what the kernel still holds: until the buses are quiet, and at most DRAIN_S,
-        # since real drives keep streaming after the bench stops; longer (BACKLOG_S) while
-        # polls still come back full, a backlog of the run itself
-        t0 = self.clock.now()
-        quiet, backlog = 0, True
-        while quiet < 3 and self.clock.now() < t0 + (BACKLOG_S if backlog else DRAIN_S):
-            n = self._poll(0.02)
-            quiet, backlog = (quiet + 1 if n == 0 else 0), n >= POLL_MAX
-        # what a lagging recorder could not take in time is counted, never silently lost
-        t_end = self.clock.now() + COUNT_S
-        for name, b in self.bus.items():
-            while self.clock.now() < t_end and (left := len(queued_frames(b, 256))):
-                self.rec.stats[name].unrecorded_at_stop += left
-
-    def deactivate(self) -> None:
-        if self.rec is not None:
-            for name, b in self.bus.items():
-                self.rec.stats[name].kernel_dropped = int(getattr(b, "rx_dropped", 0))
-            self.rec.event("stop", node="recorder")
-            self.rec.stop()
-            self.status.event("finalized", path=str(self.path),
-                              frames={n: s.frames for n, s in self.rec.stats.items()},
-                              corrupt={n: s.corrupt for n, s in self.rec.stats.items()})
-
-
-def _stdin_or_none() -> IO[str] | None:
-    return None if sys.stdin is None or sys.stdin.isatty() else sys.stdin

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """`hil inspect` throughput on a large generated log, next to a per-frame cantools decode loop.
 
-    python bench/inspect.py [--minutes 1] [--keep FILE]
+    python benchmarks/inspect_speed.py [--minutes 1] [--keep FILE]
 
 Generates a bench log of the given length at 1 kHz with 3 joints (the frames a paper-fig15
 run puts on both buses, built with the bench's own codecs and written by its recorder),
@@ -32,8 +32,8 @@ import can  # noqa: E402
 
 def generate(path: Path, minutes: float) -> int:
     from hil import config
-    from hil.bench import BenchSpec
-    from hil.recorder import MCAPRecorder, run_attachments, run_metadata
+    from hil.runtime.spec import BenchSpec
+    from hil.recorder.writer import MCAPRecorder, run_attachments, run_metadata
 
     cfg, _ = config.load("paper-fig15")
     cfg.duration_s = minutes * 60

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Realtime at 1 kHz on this machine, next to the machine's own floor measured in the same run.
 
-    python bench/realtime.py [--duration 30] [--scenario paper-fig15]
+    python benchmarks/realtime.py [--duration 30] [--scenario paper-fig15]
 
 Runs `hil up SCENARIO --bus udp --duration S` (realtime, 3 joints, recorder on) and, at the
 same time in another process, an empty loop on absolute 1 ms deadlines from the same
@@ -18,17 +18,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-# bench/inspect.py shadows the stdlib's `inspect`: keep this folder off the import path
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-
 import argparse
 import json
 import multiprocessing as mp
 import os
 import shutil
-import subprocess  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
+import subprocess
+import tempfile
+import time
 
 import numpy as np
 
@@ -38,8 +35,8 @@ T = 0.001
 def empty_loop(duration: float, busy: float, out: str, start_evt, rt: bool) -> None:
     """No work, the emulator's schedule: sleep to deadline - busy, spin, record the wake time.
     With `rt`, it gets what `--rt` gives the emulator (SCHED_FIFO at the emulator's priority)."""
-    from hil.rt import apply_rt
-    from hil.runtime import Clock
+    from hil.runtime.realtime import apply_rt
+    from hil.runtime.lifecycle import Clock
 
     if rt:
         apply_rt("emulator")
