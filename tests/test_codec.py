@@ -77,11 +77,11 @@ def test_sim_truth_is_in_the_extended_sim_range_and_grouped():
 def test_odrive_cansimple_bytes(dc):
     m = dc.set_input_torque(5, 0.5)
     assert (m.arbitration_id, m.is_fd, m.is_extended_id) == ((5 << 5) | 0x0E, False, False)
-    assert bytes(m.data) == struct.pack("<f", 0.5)
+    assert bytes(m.data) == struct.pack("<f", 0.5) + bytes(4)  # ODrive's DBC: 8-byte commands
     m = dc.encoder_estimates(1, 12.5, -3.25)
     assert m.arbitration_id == (1 << 5) | 0x09 and bytes(m.data) == struct.pack("<ff", 12.5, -3.25)
     m = dc.set_axis_state(0, 8)
-    assert m.arbitration_id == 0x07 and bytes(m.data) == struct.pack("<I", 8)
+    assert m.arbitration_id == 0x07 and bytes(m.data) == struct.pack("<I", 8) + bytes(4)
     m = dc.set_controller_mode(1, 1, 1)
     assert m.arbitration_id == 0x2B and bytes(m.data) == struct.pack("<II", 1, 1)
     m = dc.heartbeat(5, 0x800, 1)

@@ -1,4 +1,4 @@
-"""Robot emulator (hil/emulator.py): Plant (with its encoder PLL) and Axis.
+"""Robot emulator (hil/emulator/): Plant (with its encoder PLL) and Axis (more in test_odrive.py).
 
 The references come from Pinocchio's own dynamics algorithms on the plant's model and
 from the arm3 geometry, not from running the emulator.
@@ -14,12 +14,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from firmware_sim.odrive import (AXIS_ERROR_ESTOP_REQUESTED, AXIS_STATE_CLOSED_LOOP, AXIS_STATE_IDLE,
-                                 CONTROL_MODE_TORQUE)
 from firmware_sim.servo import ServoParams, joint_from_encoder, motor_torque
 from hil import config
 from hil.runtime.spec import BenchSpec
-from hil.emulator.plant import Axis, Plant
+from firmware_sim.odrive import AXIS_ERROR_ESTOP_REQUESTED, AXIS_STATE_CLOSED_LOOP, AXIS_STATE_IDLE, CONTROL_MODE_TORQUE
+from hil.emulator.axis import Axis
+from hil.emulator.plant import Plant
 from hil.emulator.node import EmulatorNode
 from hil.kinematics import load_model
 from hil.runtime.lifecycle import Clock, Status, StopFlag
@@ -207,7 +207,7 @@ def test_estop_latches_until_clear_errors():
     a.handle("Set_Input_Torque", {"Input_Torque": 0.2})
     assert a.torque_enabled
     assert a.handle("Estop", {})
-    assert a.error == AXIS_ERROR_ESTOP_REQUESTED == 0x800
+    assert a.error == AXIS_ERROR_ESTOP_REQUESTED == 0x02000000  # ODriveError of firmware 0.6
     assert a.state == AXIS_STATE_IDLE and a.input_torque == 0.0 and not a.torque_enabled
     assert not a.handle("Set_Axis_State", {"Axis_Requested_State": AXIS_STATE_CLOSED_LOOP})
     assert a.state == AXIS_STATE_IDLE and not a.torque_enabled

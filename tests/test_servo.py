@@ -12,7 +12,8 @@ import pytest
 
 from firmware_sim.dob import DobState, dob_estimate, dob_update
 from firmware_sim.odrive import (AXIS_STATE_CLOSED_LOOP, AXIS_STATE_IDLE, CONTROL_MODE_TORQUE,
-                                 INPUT_MODE_PASSTHROUGH, SHUTDOWN_COMMANDS, Bringup, Heartbeat, Phase)
+                                 INPUT_MODE_PASSTHROUGH, SHUTDOWN_COMMANDS, Bringup, ClearErrors, Heartbeat,
+                                 Phase, SetAxisState, SetControllerMode, SetInputTorque)
 from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from_encoder, motor_torque,
                                 servo_step)
 
@@ -230,10 +231,7 @@ def test_waits_for_first_heartbeat():
 def test_first_heartbeat_sends_bringup_commands_in_order():
     b, cmds = Bringup().step(HB_IDLE, 1.0, 2.0)
     assert CONTROL_MODE_TORQUE == 1 and INPUT_MODE_PASSTHROUGH == 1 and AXIS_STATE_CLOSED_LOOP == 8
-    assert cmds == [("clear_errors",),
-                    ("set_controller_mode", 1, 1),
-                    ("set_input_torque", 0.0),
-                    ("set_axis_state", 8)]
+    assert cmds == [ClearErrors(), SetControllerMode(1, 1), SetInputTorque(0.0), SetAxisState(8)]
     assert b.phase is Phase.REQUESTED and not b.torque_allowed
 
 
@@ -257,7 +255,7 @@ def test_timeout_faults_and_idles():
     b = requested(now=1.0)
     b, cmds = b.step(HB_IDLE, 3.5, 2.0)
     assert b.phase is Phase.FAULT and not b.torque_allowed
-    assert cmds == [("set_axis_state", AXIS_STATE_IDLE)]
+    assert cmds == [SetAxisState(AXIS_STATE_IDLE)]
     assert b.reason
 
 
@@ -265,7 +263,7 @@ def test_error_faults_and_idles():
     b = requested(now=1.0)
     b, cmds = b.step(Heartbeat(axis_error=0x40, axis_state=AXIS_STATE_IDLE), 3.5, 2.0)
     assert b.phase is Phase.FAULT and not b.torque_allowed
-    assert cmds == [("set_axis_state", AXIS_STATE_IDLE)]
+    assert cmds == [SetAxisState(AXIS_STATE_IDLE)]
     assert "0x40" in b.reason
     # a fault is terminal: a good heartbeat later does not re-enable torque
     b, cmds = b.step(HB_CL, 4.0, 2.0)
@@ -281,8 +279,8 @@ def test_running_axis_error_faults_with_zero_torque_and_idle(hb):
     assert b.torque_allowed
     b, cmds = b.step(hb, 1.2, 2.0)
     assert b.phase is Phase.FAULT and not b.torque_allowed
-    assert cmds == [("set_input_torque", 0.0), ("set_axis_state", AXIS_STATE_IDLE)]
+    assert cmds == [SetInputTorque(0.0), SetAxisState(AXIS_STATE_IDLE)]
 
 
 def test_shutdown_commands():
-    assert SHUTDOWN_COMMANDS == [("set_input_torque", 0.0), ("set_axis_state", AXIS_STATE_IDLE)]
+    assert SHUTDOWN_COMMANDS == (SetInputTorque(0.0), SetAxisState(AXIS_STATE_IDLE))

@@ -8,9 +8,8 @@ error and ripple, an optional contact force, torque saturation, and on the sensi
 encoder quantization with the drive's PLL position/velocity estimate (as ODrive's).
 Semi-implicit (symplectic) Euler keeps the energy of the frictionless arm bounded.
 
-`Axis` is one ODrive axis's CANSimple behaviour: IDLE -> CLOSED_LOOP_CONTROL, torque
-mode, Estop and Clear_Errors. Torque sent to an axis that is not in closed-loop torque
-control is not applied; such a joint is held by its brake.
+The ODrive axes' CANSimple behaviour lives in `hil.emulator.axis`. A joint whose axis
+is not enabled is held by its brake.
 """
 
 from __future__ import annotations
@@ -21,46 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from firmware_sim.odrive import (AXIS_ERROR_ESTOP_REQUESTED, AXIS_STATE_CLOSED_LOOP,
-                                 AXIS_STATE_IDLE, CONTROL_MODE_TORQUE)
 from hil.config import Config
 
 TWO_PI = 2.0 * math.pi
-
-
-@dataclass
-class Axis:
-    node_id: int
-    state: int = AXIS_STATE_IDLE
-    error: int = 0
-    control_mode: int = 3  # ODrive's default: position control
-    input_mode: int = 1
-    input_torque: float = 0.0  # N m, motor side
-    torque_seen: bool = False  # a Set_Input_Torque arrived since the last plant step
-
-    @property
-    def torque_enabled(self) -> bool:
-        return self.state == AXIS_STATE_CLOSED_LOOP and self.control_mode == CONTROL_MODE_TORQUE
-
-    def handle(self, cmd: str, sig: dict) -> bool:
-        """Apply one CANSimple command. Returns True when the axis state changed."""
-        before = (self.state, self.error)
-        if cmd == "Set_Axis_State":
-            req = int(sig["Axis_Requested_State"])
-            if req == AXIS_STATE_CLOSED_LOOP and self.error:
-                pass  # ODrive refuses to arm with an active error
-            elif req in (AXIS_STATE_IDLE, AXIS_STATE_CLOSED_LOOP):
-                self.state = req
-        elif cmd == "Set_Controller_Mode":
-            self.control_mode, self.input_mode = int(sig["Control_Mode"]), int(sig["Input_Mode"])
-        elif cmd == "Set_Input_Torque":
-            self.input_torque = float(sig["Input_Torque"])
-            self.torque_seen = True
-        elif cmd == "Estop":
-            self.state, self.error, self.input_torque = AXIS_STATE_IDLE, AXIS_ERROR_ESTOP_REQUESTED, 0.0
-        elif cmd == "Clear_Errors":
-            self.error = 0
-        return (self.state, self.error) != before
 
 
 @dataclass(frozen=True)

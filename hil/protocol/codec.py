@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import copy
 import struct
-from dataclasses import dataclass
+from enum import IntEnum
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import can
@@ -37,21 +38,7 @@ def group_of(base: str, joint: int) -> tuple[int, int]:
     """(group, slot) of a joint in a grouped message."""
     return divmod(joint, GROUPED[base])
 
-# ODrive CANSimple 0.6 command ids (DESIGN.md) and enums used by the bench.
-ODRIVE_CMD = {
-    "Heartbeat": 0x01,
-    "Estop": 0x02,
-    "Set_Axis_State": 0x07,
-    "Get_Encoder_Estimates": 0x09,
-    "Set_Controller_Mode": 0x0B,
-    "Set_Input_Torque": 0x0E,
-    "Clear_Errors": 0x18,
-}
-AXIS_STATE_IDLE = 1
-AXIS_STATE_CLOSED_LOOP = 8
-CONTROL_MODE_TORQUE = 1
-INPUT_MODE_PASSTHROUGH = 1
-AXIS_ERROR_ESTOP_REQUESTED = 0x800
+CAN_CLASSIC_MAX = 8
 
 
 def servo_node(joint: int) -> int:
@@ -126,6 +113,16 @@ def resolve_drive_db(node_ids: list[int], template: Path = DRIVE_DBC) -> Databas
 
 def dbc_text(db: Database) -> str:
     return db.as_dbc_string()
+
+
+def _value_table(template: Path, message: str, signal: str) -> dict[str, int]:
+    sig = _load(template).get_message_by_name(message).get_signal_by_name(signal)
+    return {str(name).upper(): int(value) for value, name in sig.choices.items()}
+
+
+# NodeStatus roles and states: their home is the DBC's value tables
+NodeRole = IntEnum("NodeRole", _value_table(CONTROL_DBC, "NodeStatus", "Role"))
+NodeState = IntEnum("NodeState", _value_table(CONTROL_DBC, "NodeStatus", "State"))
 
 
 # ---------------------------------------------------------------------- codecs
@@ -211,12 +208,14 @@ class _Layout:
     crc_byte: int | None
     fast: CompiledLayout
     id_bytes: bytes  # the frame id as the E2E CRC covers it
+    need: int  # payload bytes the signals cover (little-endian): the shortest frame that carries them all
 
 
 class _Codec:
     """Shared machinery: lookup by name or frame id, encode with E2E, decode with check."""
 
     e2e = False
+    exact_length = True  # control bus: a frame is exactly its DBC length (then the CRC is checked)
 
     def __init__(self, db: Database):
         self.db = db
@@ -231,6 +230,7 @@ class _Codec:
                 sig["CRC"].start // 8 if "CRC" in sig else None,
                 CompiledLayout(m),
                 m.frame_id.to_bytes(4, "little"),
+                max(((sg.start + sg.length + 7) // 8 for sg in m.signals), default=0),
             )
             self._by_id[m.frame_id] = lay
             self._by_name[m.name] = lay
@@ -241,9 +241,6 @@ class _Codec:
 
     def message(self, name: str) -> Message:
         return self._by_name[name].msg
-
-    def frame_ids(self, base: str) -> list[int]:
-        return [fid for fid, lay in self._by_id.items() if lay.base == base]
 
     def encode(self, name: str, signals: dict, counter: int = 0) -> can.Message:
         try:
@@ -282,8 +279,11 @@ class _Codec:
         if lay is None:
             raise DecodeError(f"unknown frame id 0x{frame_id:X}")
         m = lay.msg
-        if len(data) != m.length:
-            raise DecodeError(f"{m.name}: length {len(data)}, DBC says {m.length}")
+        if self.exact_length:
+            if len(data) != m.length:
+                raise DecodeError(f"{m.name}: length {len(data)}, DBC says {m.length}")
+        elif not lay.need <= len(data) <= CAN_CLASSIC_MAX:
+            raise DecodeError(f"{m.name}: length {len(data)}, its signals need {lay.need}..{CAN_CLASSIC_MAX}")
         if lay.crc_byte is not None and data[lay.crc_byte] != crc8_j1850(lay.id_bytes + data[: lay.crc_byte]):
             raise CrcError(f"{m.name}: CRC mismatch")
         return lay
@@ -334,7 +334,28 @@ class ControlCodec(_Codec):
 
 
 class DriveCodec(_Codec):
-    """Drive bus (classic CAN): ODrive CANSimple 0.6. No counters or CRCs: the protocol has none."""
+    """Drive bus (classic CAN): ODrive CANSimple 0.6. No counters or CRCs: the protocol has none.
+
+    Frames are encoded at the DBC length (ODrive's: 8-byte commands). A received frame decodes
+    when its payload covers the message's signals, whatever the extra length, as the firmware
+    reads it: ODrive's own examples send a 4-byte Set_Axis_State, DBC-based clients 8 bytes. A
+    shorter payload reads as zero-padded. A Get_* message (one the drive sends) addressed to a
+    drive as an RTR frame, or as an empty data frame, is a request: see `request_of`."""
+
+    exact_length = False
+    # signals a command may leave out (they read as 0): feedforwards, and Identify, which
+    # 0.5-era clients (ODrive's 0.5 DBC: Clear_Errors is 0 bytes) do not send
+    OPTIONAL = {"Set_Input_Pos": ("Vel_FF", "Torque_FF"), "Set_Input_Vel": ("Input_Torque_FF",),
+                "Clear_Errors": ("Identify",)}
+
+    def __init__(self, db: Database):
+        super().__init__(db)
+        for fid, lay in self._by_id.items():
+            opt = self.OPTIONAL.get(lay.base, ())
+            need = max(((sg.start + sg.length + 7) // 8 for sg in lay.msg.signals if sg.name not in opt), default=0)
+            if need < lay.msg.length:  # a short payload may arrive: decode it zero-padded
+                lay = replace(lay, need=need, fast=_padded(lay.fast))
+                self._by_id[fid] = self._by_name[lay.msg.name] = lay
 
     @staticmethod
     def _split(m: Message) -> tuple[str, int]:
@@ -343,6 +364,15 @@ class DriveCodec(_Codec):
 
     def _axis(self, node: int, base: str, signals: dict | None = None) -> can.Message:
         return self.encode(f"Axis{node}_{base}", signals or {})
+
+    def request_of(self, frame_id: int, data: bytes, is_remote: bool = False) -> _Layout | None:
+        """The layout of a drive-to-master message (Heartbeat, Get_*) that this frame requests:
+        an RTR frame, or an empty data frame (the firmware answers `msg.rtr || msg.len == 0`).
+        None for anything else."""
+        lay = self._by_id.get(frame_id)
+        if lay is None or lay.base not in DRIVE_TX or not (is_remote or len(data) == 0):
+            return None
+        return lay
 
     # Master -> drive
     def set_axis_state(self, node: int, state: int) -> can.Message:
@@ -355,17 +385,64 @@ class DriveCodec(_Codec):
     def set_input_torque(self, node: int, torque_nm: float) -> can.Message:
         return self._axis(node, "Set_Input_Torque", {"Input_Torque": torque_nm})
 
+    def set_input_vel(self, node: int, vel_rev_s: float, torque_ff_nm: float = 0.0) -> can.Message:
+        return self._axis(node, "Set_Input_Vel", {"Input_Vel": vel_rev_s, "Input_Torque_FF": torque_ff_nm})
+
+    def set_input_pos(self, node: int, pos_rev: float, vel_ff_rev_s: float = 0.0,
+                      torque_ff_nm: float = 0.0) -> can.Message:
+        """Vel_FF and Torque_FF travel as int16 in units of 0.001 (saturating at +-32.767)."""
+        return self._axis(node, "Set_Input_Pos",
+                          {"Input_Pos": pos_rev, "Vel_FF": vel_ff_rev_s, "Torque_FF": torque_ff_nm})
+
+    def set_limits(self, node: int, vel_limit_rev_s: float, current_limit_a: float) -> can.Message:
+        return self._axis(node, "Set_Limits", {"Velocity_Limit": vel_limit_rev_s, "Current_Limit": current_limit_a})
+
+    def set_pos_gain(self, node: int, pos_gain: float) -> can.Message:
+        return self._axis(node, "Set_Pos_Gain", {"Pos_Gain": pos_gain})
+
+    def set_vel_gains(self, node: int, vel_gain: float, vel_integrator_gain: float) -> can.Message:
+        return self._axis(node, "Set_Vel_Gains", {"Vel_Gain": vel_gain, "Vel_Integrator_Gain": vel_integrator_gain})
+
+    def set_absolute_position(self, node: int, pos_rev: float) -> can.Message:
+        return self._axis(node, "Set_Absolute_Position", {"Position": pos_rev})
+
     def clear_errors(self, node: int) -> can.Message:
         return self._axis(node, "Clear_Errors", {"Identify": 0})
 
     def estop(self, node: int) -> can.Message:
         return self._axis(node, "Estop")
 
+    def request(self, node: int, base: str) -> can.Message:
+        """An RTR request for a drive-to-master message, e.g. "Get_Iq"."""
+        m = self.message(f"Axis{node}_{base}")
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=m.is_extended_frame,
+                           is_remote_frame=True, dlc=m.length, check=False)
+
     # drive -> master
-    def heartbeat(self, node: int, axis_error: int, axis_state: int) -> can.Message:
+    def heartbeat(self, node: int, axis_error: int, axis_state: int, procedure_result: int = 0,
+                  trajectory_done: int = 0) -> can.Message:
         return self._axis(node, "Heartbeat", {"Axis_Error": axis_error, "Axis_State": axis_state,
-                                              "Procedure_Result": 0, "Trajectory_Done_Flag": 0})
+                                              "Procedure_Result": procedure_result,
+                                              "Trajectory_Done_Flag": trajectory_done})
 
     def encoder_estimates(self, node: int, pos_rev: float, vel_rev_s: float) -> can.Message:
         return self._axis(node, "Get_Encoder_Estimates",
                           {"Pos_Estimate": pos_rev, "Vel_Estimate": vel_rev_s})
+
+    def answer(self, node: int, base: str, signals: dict) -> can.Message:
+        """Any drive-to-master message from its signals (e.g. `Axis.answer(base)`)."""
+        return self._axis(node, base, signals)
+
+
+# messages a drive sends (cyclic or on request); the others are commands to it
+DRIVE_TX = frozenset({"Get_Version", "Heartbeat", "Get_Error", "Get_Encoder_Estimates", "Get_Iq", "Get_Temperature",
+                      "Get_Bus_Voltage_Current", "Get_Torques", "Get_Powers"})
+
+
+def _padded(fast: CompiledLayout) -> CompiledLayout:
+    """The same layout, decoding a payload shorter than its DBC length as zero-padded."""
+    out = copy.copy(fast)
+    n, decode, values = fast.length, fast.decode, fast.values
+    out.decode = lambda d: decode(d if len(d) >= n else bytes(d).ljust(n, b"\0"))
+    out.values = lambda d: values(d if len(d) >= n else bytes(d).ljust(n, b"\0"))
+    return out

@@ -14,8 +14,8 @@ from typing import IO
 
 import can
 
-from hil.protocol.codec import NODE_RECORDER
-from hil.recorder.writer import MCAPRecorder, frame_of, run_attachments, run_metadata
+from hil.recorder.core import RecorderCore
+from hil.recorder.writer import MCAPRecorder, frame_of
 from hil.runtime.lifecycle import Node
 from hil.runtime.spec import BenchSpec
 
@@ -70,15 +70,12 @@ class RecorderNode(Node):
                     os.nice(19)
                 except OSError:
                     pass
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         # a large queue: under --rt the loop's SCHED_FIFO nodes come first, and on a loaded
         # machine the recorder can fall seconds behind before it catches up
         self.bus = {name: self.spec.open(name, rcvbuf=RCVBUF) for name in ("control", "drive")}
         self._buses += list(self.bus.values())
-        self.rec = MCAPRecorder(self.path, {"control": self.spec.control, "drive": self.spec.drive},
-                                run_metadata(self.spec, self.spec.extra), run_attachments(self.spec))
-        self.rec.event("start", node="recorder", message=str(self.path))
-        self.status_counter = 0
+        self.core = RecorderCore(self.spec, self.path)
+        self.rec = self.core.rec
         self._fds = {b.fileno(): (name, b) for name, b in self.bus.items()}
 
     def _poll(self, timeout: float) -> int:
@@ -117,30 +114,21 @@ class RecorderNode(Node):
                 pass
 
     def _progress(self) -> None:
-        """NodeStatus with the last SimTick cycle recorded: lockstep backpressure for the emulator."""
-        self.status_counter += 1
-        tick = self.rec.last_tick if self.rec.last_tick is not None else 0
-        msg = self.spec.control.node_status(NODE_RECORDER, 4, 1, tick, 0, 0, self.status_counter)
-        self.bus["control"].send(msg)
-        # a socket does not receive its own frames: record this one as sent, so the log holds
-        # every frame on the bus (candump, beside the bench, sees it too)
-        msg.timestamp = time.time()
-        self.rec.record("control", msg)
+        for bus, msg in self.core.poll(self.clock.now()):
+            self.bus[bus].send(msg)
+            msg.timestamp = time.time()
+            self.rec.record(bus, msg)  # recorded as sent: a socket does not receive its own frames
 
     def run(self) -> None:
-        t_beat = 0.0
         while not self.stop:
             # Poll on a timer, never block on the buses: a frame that wakes a sleeping reader
             # makes its sender pay for the wake-up (20-50 us on this VM, in the control loop).
             # Frames wait in the kernel meanwhile, with their kernel timestamps.
             if self._poll(0.0) < POLL_MAX:  # caught up: let the next batch gather
                 time.sleep(BATCH_S)
-            now = self.clock.now()
-            if now - t_beat >= 0.01:  # NodeStatus every 10 ms, as the DBC's cycle time says
-                t_beat = now
-                self._progress()
-                frames = {n: s.frames for n, s in self.rec.stats.items()}
-                self.status.beat(state="recording", cycle=self.rec.last_tick or 0, frames=frames)
+            self._progress()
+            if self.status.due():
+                self.status.beat(**self.core.status())
         # drain what the kernel still holds: until the buses are quiet, and at most DRAIN_S,
         # since real drives keep streaming after the bench stops; longer (BACKLOG_S) while
         # polls still come back full, a backlog of the run itself

@@ -1,0 +1,161 @@
+"""The controller on the control bus, sans I/O: JointState of every joint in, AccRef per
+joint, the monitoring frame and its heartbeat out.
+
+- Until the first JointState arrives it heartbeats (NodeStatus) every 10 ms: the servos
+  wait for that to bring their axes up.
+- Lockstep: cycle k runs when JointState(k) of every joint is in (matched by counter).
+- Realtime: it runs on the newest cycle any servo has reported, once every joint has
+  reported it or `T/2` after the first did, with the freshest state of the late joints;
+  each late joint counts as a stale input.
+- AccRef_j carries the counter of the JointState_j it answers, so each servo matches its
+  own cycle even when real drives' cycles are offset; a joint not heard from yet gets none.
+
+A runner feeds `on_frame`, calls `poll(now)` after each frame and at `next_wakeup()`, and
+sends what `take()` gives.
+"""
+
+from __future__ import annotations
+
+import can
+import numpy as np
+
+from hil import config as config_mod
+from hil.controller.law import Controller, ControllerInputs, ControllerState
+from hil.errors import DecodeError, NodeFault
+from hil.kinematics import Kinematics, load_model
+from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
+from hil.runtime.spec import BenchSpec
+
+HEARTBEAT_S = 0.01  # NodeStatus while waiting, as the DBC's cycle time says
+STALL_S = 0.5  # realtime: no new JointState this long is a fault
+
+
+class ControllerCore:
+    name = "controller"
+
+    def __init__(self, spec: BenchSpec):
+        self.spec, self.cfg = spec, spec.cfg
+        cfg, cc = self.cfg, spec.control
+        self.cc = cc
+        self.n = cfg.n_joints
+        model = load_model(config_mod.urdf_path(cfg), [j.name for j in cfg.joints])
+        self.law = Controller(cfg, Kinematics(model, cfg.robot.tool_frame))  # offline IK happens here
+        self.s = ControllerState()
+        self.js_ids = {cc.message(f"JointState_J{j}").frame_id: j for j in range(self.n)}
+        self.subscriptions = {"control": list(self.js_ids)}
+        self.lockstep = spec.lockstep
+        self.T = cfg.period_s
+        self.q = np.zeros(self.n)
+        self.qd = np.zeros(self.n)
+        # per joint, as plain ints (checked on every frame, where numpy scalars cost more)
+        self.counter = [-1] * self.n  # 8-bit counter of the freshest JointState
+        self.kj = [-1] * self.n  # its full cycle, unwrapped
+        self.k = -1  # the last cycle computed
+        self.started = False  # a JointState has arrived: the run is on
+        self.t_hb = -float("inf")
+        self.t_wait: float | None = None
+        self.cutoff: float | None = None  # realtime: the gathering of cycle `target` ends then
+        self.target = -1
+        self.stale = self.corrupt = 0
+        self.singular = False
+        self.hb_counter = 0
+        self.frames: list[tuple[str, can.Message]] = []
+        self.events: list[tuple[str, dict]] = []
+
+    def take(self) -> list[tuple[str, can.Message]]:
+        out, self.frames = self.frames, []
+        return out
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.cfg.cycles - 1
+
+    def _heartbeat(self, cycle: int) -> None:
+        self.hb_counter += 1
+        self.frames.append(("control", self.cc.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN,
+                                                           cycle, 0, self.stale, self.hb_counter)))
+
+    def on_frame(self, bus: str, msg: can.Message) -> None:
+        j = self.js_ids.get(msg.arbitration_id)
+        if j is None:
+            return
+        try:
+            _, sig = self.cc.decode(msg.arbitration_id, msg.data)
+        except DecodeError:
+            self.corrupt += 1  # counted, never applied
+            return
+        c = int(sig["Counter"])
+        # the servo's cycle, unwrapped from the 8-bit counter (its frames only move forward)
+        self.kj[j] = c if self.kj[j] < 0 else self.kj[j] + ((c - self.kj[j]) & 0xFF)
+        self.q[j], self.qd[j], self.counter[j] = sig["Q"], sig["Qd"], c
+        self.started = True
+
+    def next_wakeup(self) -> float | None:
+        if self.done:
+            return None
+        if not self.started:
+            return self.t_hb + HEARTBEAT_S
+        if self.cutoff is not None:
+            return self.cutoff
+        if self.t_wait is None:
+            return None
+        return self.t_wait + (self.cfg.runtime.lockstep_timeout_s if self.lockstep else STALL_S)
+
+    def poll(self, now: float) -> None:
+        """Act on what has come in. Call it after every frame, and at `next_wakeup()`."""
+        if self.done:
+            return
+        if not self.started:
+            if now - self.t_hb >= HEARTBEAT_S:
+                self.t_hb = now
+                self._heartbeat(0)
+            return
+        if self.t_wait is None:
+            self.t_wait = now
+        if self.lockstep:
+            want = (self.k + 1) & 0xFF
+            if all(c == want for c in self.counter):
+                self._step(self.k + 1, now)
+            elif now - self.t_wait > self.cfg.runtime.lockstep_timeout_s:
+                late = [j for j in range(self.n) if self.counter[j] != want]
+                raise NodeFault(self.name, self.k + 1, f"no JointState({self.k + 1}) from joints {late} "
+                                "(lockstep timeout)")
+            return
+        if self.cutoff is None:
+            if max(self.kj) > self.k:  # a new cycle: gather it for at most T/2
+                self.target, self.cutoff = max(self.kj), now + 0.5 * self.T
+            elif now - self.t_wait > STALL_S:
+                raise NodeFault(self.name, self.k, "JointState frames stopped arriving")
+        if self.cutoff is not None and (min(self.kj) >= self.target or now >= self.cutoff):
+            self.stale += sum(kj < self.target for kj in self.kj)
+            self.cutoff = None
+            self._step(self.target, now)
+
+    def _step(self, k: int, now: float) -> None:
+        cc = self.cc
+        self.k, self.t_wait = k, now
+        # the command of the plant's cycle k: realtime skips never shift the trajectory
+        self.s, out = self.law.step(ControllerState(k, self.s.singular_events),
+                                    ControllerInputs(self.q.copy(), self.qd.copy()))
+        c = k & 0xFF
+        for j in range(self.n):
+            if self.counter[j] >= 0:
+                self.frames.append(("control", cc.acc_ref(j, float(out.acc_ref[j]), self.counter[j])))
+        if out.q_cmd is not None:
+            self.frames += [("control", m) for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd)]
+        if out.x_cmd is not None:
+            x, xd = out.x_cmd, out.xd_cmd
+            self.frames.append(("control", cc.encode("MonitorTask", {
+                "XCmd": x[0], "YCmd": x[1], "ZCmd": x[2], "XdCmd": xd[0], "YdCmd": xd[1],
+                "ZdCmd": xd[2], "Damping": out.damping, "Singular": int(out.singular)}, c)))
+        if out.singular != self.singular:
+            self.singular = out.singular
+            self.events.append(("singularity" if out.singular else "singularity_cleared",
+                                {"cycle": k, "damping": round(out.damping, 5)}))
+        if k % 10 == 0:
+            self._heartbeat(k)
+
+    def status(self) -> dict:
+        return {"state": "done" if self.done else ("run" if self.started else "waiting"),
+                "cycle": self.k + 1 if not self.done else self.cfg.cycles, "stale": self.stale,
+                "corrupt": self.corrupt}

@@ -1,0 +1,262 @@
+"""The emulator on the buses, sans I/O: the plant and its ODrive axes on the drive bus,
+ground truth on the control bus (sim-only IDs). It owns the bench's cycle.
+
+- Bring-up: heartbeats every `emulator.heartbeat_period_s`, commands served, brakes on
+  until every axis is in closed-loop torque control (with `free_run`, standing in for real
+  drives in realtime, it streams after `emulator.start_timeout_s` anyway, unarmed joints
+  held by their brakes).
+- Cycle k: `sample(k)` sends every axis's encoder estimate (and heartbeats every
+  `heartbeat_period_s`); the ground truth of period k-1 follows, off the critical path
+  (`send_truth`); the torques of cycle k are collected; `step_plant` applies them over the
+  period.
+- Lockstep (`poll`): sample k goes out once every enabled axis has answered k-1 with its
+  torque. A drive latches its setpoint for the period: a command to an axis that already
+  answered is applied after the plant step, so the period's torque and the axes it applied
+  to never depend on arrival order.
+- Realtime: the runner sequences the same steps on absolute deadlines; `skip` integrates
+  periods a stall made it miss, with the held setpoints.
+"""
+
+from __future__ import annotations
+
+import can
+import numpy as np
+
+from hil import config as config_mod
+from hil.emulator.axis import Axis
+from hil.emulator.plant import Plant, Sample
+from hil.errors import NodeFault
+from hil.kinematics import load_model
+from hil.protocol.codec import NODE_RECORDER
+from hil.runtime.spec import BenchSpec
+
+DRIVE_COMMANDS = ("Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque", "Estop", "Clear_Errors")
+FLOW_EVERY = 50  # lockstep: cycles between flow-control checkpoints
+
+
+class EmulatorCore:
+    name = "emulator"
+
+    def __init__(self, spec: BenchSpec, free_run: bool = False):
+        self.spec, self.cfg = spec, spec.cfg
+        cfg, dc = self.cfg, spec.drive
+        self.dc, self.cc = dc, spec.control
+        self.free_run = free_run
+        model = load_model(config_mod.urdf_path(cfg), [j.name for j in cfg.joints])
+        tr = cfg.trajectory
+        q0 = np.asarray(tr.points[0] if tr.kind == "joint_ptp" else tr.start_q, dtype=float)
+        self.plant = Plant(cfg, model, q0)
+        self.axes = [Axis(j.node_id) for j in cfg.joints]
+        self.by_node = {a.node_id: a for a in self.axes}
+        self.rec_id = self.cc.message(f"NodeStatus_{NODE_RECORDER}").frame_id
+        self.subscriptions = {
+            "drive": [dc.message(f"Axis{j.node_id}_{c}").frame_id for j in cfg.joints for c in DRIVE_COMMANDS],
+            "control": [self.rec_id]}
+        self.lockstep = spec.lockstep
+        self.n = cfg.cycles
+        self.hb_cycles = max(1, round(cfg.emulator.heartbeat_period_s / cfg.period_s))
+        self.k = 0
+        self.running = False  # bring-up over: cycles run
+        self.sampled = False  # sample k is out, its torques are being collected
+        self.finished = False  # every cycle run and its truth sent
+        self.t_hb = -float("inf")
+        self.t_start: float | None = None
+        self.t_wait = 0.0
+        self.truth: tuple[int, Sample, int] | None = None  # ground truth of the last period
+        self.latched: list[can.Message] = []  # lockstep: commands held for the next period
+        self.recorder_cycle: int | None = None
+        self.flow_window: int | None = None  # lockstep: cycles the recorder may trail (None: unbounded)
+        self.checkpoint = -1
+        self.at_checkpoint = self.waiting_recorder = False
+        self.late = self.skipped = 0
+        self.frames: list[tuple[str, can.Message]] = []
+        self.events: list[tuple[str, dict]] = []
+
+    def take(self) -> list[tuple[str, can.Message]]:
+        out, self.frames = self.frames, []
+        return out
+
+    def _fault(self, reason: str) -> NodeFault:
+        return NodeFault(self.name, self.k, reason)
+
+    # ------------------------------------------------------------------ inputs
+    def on_frame(self, bus: str, msg: can.Message) -> None:
+        if bus == "control":
+            if msg.arbitration_id == self.rec_id:
+                try:
+                    _, sig = self.cc.decode(msg.arbitration_id, msg.data)
+                except Exception:
+                    return
+                self.recorder_cycle = int(sig["Cycle"])
+            return
+        lay = self.dc.lookup(msg.arbitration_id)
+        if lay is None or lay.base not in DRIVE_COMMANDS:
+            return
+        axis = self.by_node[lay.index]
+        if self.lockstep and self.sampled and axis.torque_seen:
+            self.latched.append(msg)  # this period's setpoint is latched
+            return
+        self._apply(msg, lay, axis)
+
+    def _apply(self, msg: can.Message, lay, axis: Axis) -> None:
+        try:
+            _, sig = self.dc.decode(msg.arbitration_id, msg.data)
+        except Exception:
+            return  # a malformed command is ignored, as a drive would
+        if axis.handle(lay.base, sig):
+            self._heartbeat(axis)
+            self.events.append(("axis_state", {"axis": axis.node_id, "state": axis.state, "error": axis.error}))
+
+    def _heartbeat(self, axis: Axis) -> None:
+        self.frames.append(("drive", self.dc.heartbeat(axis.node_id, axis.error, axis.state)))
+
+    # ---------------------------------------------------------------- the cycle
+    def sample(self) -> Sample:
+        """The drive side of sample k: what the servos wait for, sent first."""
+        k = self.k
+        for a in self.axes:
+            a.torque_seen = False
+        s = self.plant.sample()
+        dc = self.dc
+        for j, axis in enumerate(self.axes):
+            self.frames.append(("drive", dc.encoder_estimates(axis.node_id, float(s.pos_rev[j]),
+                                                             float(s.vel_rev_s[j]))))
+        if k % self.hb_cycles == 0:
+            for a in self.axes:
+                self._heartbeat(a)
+        self.sampled = True
+        self._sample = s
+        return s
+
+    def send_truth(self) -> None:
+        """Sim-only ground truth of the last period and the axes that applied torque over it."""
+        if self.truth is None:
+            return
+        k, s, applied = self.truth
+        self.truth = None
+        cc = self.cc
+        c = k & 0xFF
+        self.frames += [("control", m) for m in cc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot,
+                                                           TauDis=s.tau_dis)]
+        self.frames.append(("control", cc.encode("SimTick", {"Cycle": k, "Applied": applied}, c)))
+
+    def torques_in(self) -> bool:
+        return all(a.torque_seen for a in self.axes if a.torque_enabled)
+
+    def step_plant(self) -> None:
+        """Period k with the axes' setpoints; then on to k+1."""
+        self.truth = (self.k, self._sample, self._integrate())
+        self.sampled = False
+        self.k += 1
+        if self.k < self.n:  # after the last period, only once its truth is out (`finish`)
+            self._apply_latched()
+
+    def _apply_latched(self) -> None:
+        latched, self.latched = self.latched, []
+        for msg in latched:
+            self.on_frame("drive", msg)
+
+    def _integrate(self) -> int:
+        enabled = [a.torque_enabled for a in self.axes]
+        self.plant.step(np.array([a.input_torque for a in self.axes]), np.array(enabled))
+        return sum(1 << j for j, on in enumerate(enabled) if on) & 0xFF
+
+    def skip(self, due: int) -> None:
+        """Realtime, more than a period late (the machine stalled us): the robot kept moving,
+        so the missed periods are integrated with the held setpoints, but no stale sample is
+        sent. The log says which cycles were never sampled."""
+        count = min(due, self.n) - self.k
+        if count <= 0:
+            return
+        self.events.append(("skipped", {"cycle": self.k, "count": count}))
+        for _ in range(count):
+            self._integrate()
+        self.skipped += count
+        self.k += count
+
+    def finish(self) -> None:
+        self.send_truth()
+        self.finished = True
+        self.events.append(("done", {"cycle": self.n, "late": self.late, "skipped": self.skipped}))
+        self._apply_latched()
+
+    # ------------------------------------------------------------- scheduling
+    def serve(self, now: float) -> None:
+        """Outside the cycles (bring-up, after the last one): heartbeats on the clock."""
+        if now - self.t_hb >= self.cfg.emulator.heartbeat_period_s:
+            self.t_hb = now
+            for a in self.axes:
+                self._heartbeat(a)
+
+    def bring_up(self, now: float) -> bool:
+        """Heartbeats on the clock until the axes are armed; True once the cycles may run."""
+        self.serve(now)
+        if self.armed(now):
+            self.running, self.t_wait = True, now
+        return self.running
+
+    def armed(self, now: float) -> bool:
+        """Bring-up: every axis in closed-loop torque control (or, with `free_run` in realtime,
+        the start timeout passed). Raises when the axes never come up."""
+        if self.t_start is None:
+            self.t_start = now
+        if all(a.torque_enabled for a in self.axes):
+            return True
+        off = [a.node_id for a in self.axes if not a.torque_enabled]
+        if self.free_run and not self.lockstep and now - self.t_start > self.cfg.emulator.start_timeout_s:
+            self.events.append(("streaming_unarmed", {"axes": off}))
+            return True
+        if now - self.t_start > self.cfg.runtime.lockstep_timeout_s * 10:
+            raise self._fault(f"axes {off} were never put into closed-loop torque control")
+        return False
+
+    def next_wakeup(self) -> float | None:
+        if not self.running or self.finished:
+            return self.t_hb + self.cfg.emulator.heartbeat_period_s
+        return self.t_wait + self.cfg.runtime.lockstep_timeout_s
+
+    def poll(self, now: float) -> None:
+        """Lockstep: act on what has come in. Call it after every frame, and at `next_wakeup()`."""
+        if not self.running and not self.bring_up(now):
+            return
+        if self.finished:
+            self.serve(now)
+            return
+        timeout = self.cfg.runtime.lockstep_timeout_s
+        while True:
+            if not self.sampled:
+                if self.k >= self.n:
+                    self.finish()
+                    return
+                if self._flow_blocked(now):
+                    return
+                self.sample()
+                self.send_truth()
+                self.t_wait = now
+            if not self.torques_in():
+                if now - self.t_wait > timeout:
+                    missing = [a.node_id for a in self.axes if a.torque_enabled and not a.torque_seen]
+                    raise self._fault(f"no torque from axes {missing} (lockstep timeout)")
+                return
+            self.step_plant()
+
+    def _flow_blocked(self, now: float) -> bool:
+        """Lockstep flow control (`flow_window` set by the multi-process runner): every
+        FLOW_EVERY cycles, stop at a checkpoint so the runner can feed the recorder's
+        NodeStatus (its Cycle is the last SimTick it wrote), and hold the next sample while
+        the recorder trails by more than the window."""
+        if self.flow_window is None or self.k % FLOW_EVERY:
+            return False
+        if self.checkpoint != self.k:
+            self.checkpoint, self.t_wait = self.k, now
+            self.at_checkpoint = True
+            return True
+        self.at_checkpoint = False
+        self.waiting_recorder = self.recorder_cycle is not None and self.k - self.recorder_cycle > self.flow_window
+        if self.waiting_recorder and now - self.t_wait > self.cfg.runtime.lockstep_timeout_s:
+            raise self._fault(f"recorder stalled at cycle {self.recorder_cycle}")
+        return self.waiting_recorder
+
+    def status(self) -> dict:
+        return {"state": "done" if self.finished else ("run" if self.running else "bringup"),
+                "cycle": self.k, "misses": self.late + self.skipped}

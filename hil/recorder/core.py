@@ -1,0 +1,46 @@
+"""The recorder as a node on the bus, sans I/O: frames and events in, the MCAP file and its
+NodeStatus out. The NodeStatus carries the last SimTick cycle written, which the
+multi-process emulator uses for lockstep flow control (`hil.emulator.core`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+
+from hil.protocol.codec import NODE_RECORDER, NodeRole, NodeState
+from hil.recorder.writer import MCAPRecorder, run_attachments, run_metadata
+from hil.runtime.spec import BenchSpec
+
+STATUS_S = 0.01  # NodeStatus every 10 ms, as the DBC's cycle time says
+
+
+class RecorderCore:
+    name = "recorder"
+
+    def __init__(self, spec: BenchSpec, path: Path, metadata: dict | None = None):
+        self.spec = spec
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = MCAPRecorder(path, {"control": spec.control, "drive": spec.drive},
+                                run_metadata(spec, metadata), run_attachments(spec))
+        self.rec.event("start", node="recorder", message=str(path))
+        self.t_status = -float("inf")
+        self.status_counter = 0
+
+    def next_wakeup(self) -> float:
+        return self.t_status + STATUS_S
+
+    def poll(self, now: float) -> list[tuple[str, can.Message]]:
+        """Its NodeStatus when due. The caller records it as sent: a socket does not receive
+        its own frames, and the log holds every frame on the bus (as candump beside it sees)."""
+        if now - self.t_status < STATUS_S:
+            return []
+        self.t_status = now
+        self.status_counter += 1
+        tick = self.rec.last_tick if self.rec.last_tick is not None else 0
+        return [("control", self.spec.control.node_status(NODE_RECORDER, NodeRole.RECORDER, NodeState.RUN,
+                                                          tick, 0, 0, self.status_counter))]
+
+    def status(self) -> dict:
+        return {"state": "recording", "cycle": self.rec.last_tick or 0,
+                "frames": {n: s.frames for n, s in self.rec.stats.items()}}

@@ -1,0 +1,171 @@
+"""`hil up --engine inproc`: every node core in one process, under one deterministic
+scheduler, on virtual time. Lockstep by nature.
+
+The cores are the ones the processes engine runs (`hil.{servo,controller,emulator,recorder}
+.core`), frames go through the same DBC codecs, and the same MCAP writer records them, so
+per arbitration ID the log holds the payloads a `--engine processes --lockstep` run gives.
+
+Delivery is direct and in memory: a frame a core sends is appended to one FIFO, and handed,
+in order, to every core whose receive filter passes its ID (as the kernel's filters do),
+after the recorder has written it. python-can's `virtual` interface would add a queue and a
+lock per receiver and a `can.Message` copy per delivery for nothing the engine needs
+(`benchmarks/inproc.py` measures both).
+
+Virtual time: every delivered frame advances it by HOP_S, and the emulator's sample k is
+stamped no earlier than t_run + k T, so a log's times and periods read as a real run's;
+timers (heartbeats, bring-up) and timeouts run on the same clock, so a lost input becomes a
+timeout and a fault, never a hang.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+from pathlib import Path
+from typing import Callable
+
+from hil.controller.core import ControllerCore
+from hil.emulator.core import EmulatorCore
+from hil.errors import HilError, NodeFault
+from hil.recorder.core import RecorderCore
+from hil.runtime.spec import BenchSpec
+from hil.runtime.supervisor import RunResult
+from hil.servo.core import ServoCore
+
+HOP_S = 1e-6  # virtual time a delivered frame takes
+STATUS_S = 0.5  # wall-clock seconds between progress lines
+
+
+class InprocEngine:
+    def __init__(self, spec: BenchSpec, path: Path, on_status: Callable[[dict], None] | None = None):
+        if not spec.lockstep:
+            raise HilError("--engine inproc runs lockstep only (one deterministic scheduler); add --lockstep")
+        self.spec, self.path = spec, path
+        self.on_status = on_status or (lambda _s: None)
+        buses = {n: dataclasses.replace(rb, backend="inproc", channel="memory", port=0, notice="")
+                 for n, rb in spec.buses.items()}
+        self.spec = spec = dataclasses.replace(spec, buses=buses)
+        self.emulator = EmulatorCore(spec)
+        self.servos = [ServoCore(spec, j) for j in range(spec.cfg.n_joints)]
+        self.controller = ControllerCore(spec)
+        self.cores = [self.emulator, *self.servos, self.controller]  # the processes engine's start order
+        self.routes: dict[tuple[str, int], list] = {}
+        for core in self.cores:
+            for bus, ids in core.subscriptions.items():
+                for i in ids:
+                    self.routes.setdefault((bus, i), []).append(core)
+        self.queue: deque = deque()
+        self.events: list[dict] = []
+        self.now = 0.0
+        self.t_run: float | None = None
+        self.recorder: RecorderCore | None = None
+
+    # --------------------------------------------------------------- plumbing
+    def _event(self, node: str, name: str, fields: dict) -> None:
+        ev = {"node": node, "event": name, **fields}
+        self.events.append(ev)
+        self.recorder.rec.event(name, **{k: v for k, v in ev.items() if k != "event"})
+
+    def _collect(self, core) -> None:
+        out = core.take()
+        if out:
+            self.queue.extend(out)
+        if core.events:
+            for name, fields in core.events:
+                self._event(core.name, name, fields)
+            core.events.clear()
+
+    def _poll(self, core) -> None:
+        core.poll(self.now)
+        self._collect(core)
+
+    def _deliver(self) -> None:
+        """Every queued frame, in order, to the recorder and to each core that receives it."""
+        queue, routes, record = self.queue, self.routes, self.recorder.rec.record
+        emu, T = self.emulator, self.spec.cfg.period_s
+        while queue:
+            bus, msg = queue.popleft()
+            self.now += HOP_S
+            if self.t_run is not None:
+                self.now = max(self.now, self.t_run + emu.k * T)
+            msg.timestamp = self.wall0 + self.now
+            record(bus, msg)
+            if self.now >= self.recorder.next_wakeup():
+                self._recorder_status()
+            for core in routes.get((bus, msg.arbitration_id), ()):
+                core.on_frame(bus, msg)
+                core.poll(self.now)
+                self._collect(core)
+            if self.t_run is None and emu.running:
+                self.t_run = self.now
+
+    def _timers(self) -> None:
+        """Nothing queued: advance virtual time to the next timer and run the cores due."""
+        rec = self.recorder
+        wakes = [(w, c) for c in self.cores if (w := c.next_wakeup()) is not None]
+        if not wakes:
+            raise HilError("in-process engine: no frame queued and no timer set (a deadlock)")
+        self.now = max(self.now, min(w for w, _ in wakes))
+        for w, core in wakes:
+            if w <= self.now:
+                self._poll(core)
+        if rec.next_wakeup() <= self.now:
+            self._recorder_status()
+
+    def _recorder_status(self) -> None:
+        rec = self.recorder
+        for bus, msg in rec.poll(self.now):
+            msg.timestamp = self.wall0 + self.now
+            rec.rec.record(bus, msg)  # no core here listens to it (no flow control in one process)
+
+    def _finished(self) -> bool:
+        return self.emulator.finished and self.controller.done and all(s.done for s in self.servos)
+
+    # -------------------------------------------------------------------- run
+    def run(self) -> RunResult:
+        n = self.spec.cfg.cycles
+        t_start = time.monotonic()
+        self.wall0 = time.time()
+        self.recorder = RecorderCore(self.spec, self.path, {"engine": "inproc"})
+        ok, reason = False, ""
+        try:
+            self._event("supervisor", "bench_started", {"mode": "lockstep", "engine": "inproc", "cycles": n})
+            for core in self.cores:
+                self._poll(core)
+            t_status = time.monotonic()
+            while not self._finished():
+                if self.queue:
+                    self._deliver()
+                else:
+                    self._timers()
+                if time.monotonic() - t_status >= STATUS_S:
+                    t_status = time.monotonic()
+                    self.on_status({"cycle": self.emulator.k, "cycles": n,
+                                    "rate": self.emulator.k / (t_status - t_start)})
+            ok, reason = True, "complete"
+            self._event("supervisor", "bench_complete", {"cycles": n})
+        except NodeFault as f:
+            reason = f"{f.node} at cycle {f.cycle}: {f.reason}"
+            self._event(f.node, "fault", {"cycle": f.cycle, "message": str(f)})
+            self._event("supervisor", "bench_fault", {"message": reason})
+        except KeyboardInterrupt:
+            reason = "interrupted (Ctrl-C)"
+            self._event("supervisor", "bench_interrupted", {"message": reason})
+        finally:
+            self._stop()
+        stats = {"frames": {b: s.frames for b, s in self.recorder.rec.stats.items()}}
+        done = min([self.controller.k + 1, *(s.k for s in self.servos)])
+        return RunResult(self.path, ok, reason, done, n, time.monotonic() - t_start, self.events, stats)
+
+    def _stop(self) -> None:
+        """Reverse start order, as the processes engine: every servo's axis torque-free and
+        IDLE, delivered to the drives; then the recorder finalizes the file."""
+        try:
+            for s in reversed(self.servos):
+                s.shutdown()
+                self._collect(s)
+            self._deliver()
+        finally:
+            self.recorder.rec.event("stop", node="recorder")
+            self.recorder.rec.stop()

@@ -1,0 +1,271 @@
+"""Joint j's servo on the buses, sans I/O: frames and time in, frames and events out.
+
+The numerical firmware (`firmware_sim`: DOB, eq. (6)/(8), the ODrive bring-up) is wrapped
+in what a servo does on CAN:
+
+- wait for the controller's heartbeat, then bring the axis up (closed loop, torque mode);
+  with torque disabled (a dry run against real drives) the axis is never armed;
+- on encoder frame k, use AccRef(k-1). Lockstep: step only once that very AccRef is in
+  (matched by counter). Realtime: act on the freshest encoder sample (older queued ones
+  advance the DOB and the cycle count, `servo_skip`), with whatever AccRef(k-1) is there,
+  and count a stale input when it is missing;
+- send JointState(k) first (the controller's AccRef(k) is the loop's critical path), then
+  the torque, and NodeStatus every 10 cycles;
+- at any stop: zero torque and IDLE (`shutdown`, safe to call twice).
+
+A runner feeds `on_frame` and calls `poll(now)`; `next_wakeup()` says when `poll` must run
+even if no frame comes (bring-up and timeouts). Outputs accumulate in `frames` and
+`events` until the runner takes them (`take`).
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import can
+
+from firmware_sim.odrive import SHUTDOWN_COMMANDS, Bringup, DriveCommand, Heartbeat, Phase, SetInputTorque
+from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from_encoder, motor_torque,
+                                servo_skip, servo_step)
+from hil.errors import DecodeError, NodeFault
+from hil.protocol.cansimple import command_frame
+from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState, servo_node
+from hil.runtime.spec import BenchSpec
+
+
+class Stage(Enum):
+    WAIT_CONTROLLER = "wait_controller"
+    BRINGUP = "bringup"
+    RUN = "run"
+    DONE = "done"
+
+
+class ServoCore:
+    def __init__(self, spec: BenchSpec, joint: int):
+        self.spec, self.j = spec, joint
+        self.name = f"servo{joint}"
+        jc = self.jc = spec.cfg.joints[joint]
+        sc = spec.cfg.servo
+        self.p = ServoParams(jc.J_n, jc.K_tn, jc.g, spec.cfg.period_s, jc.tau_max, jc.gear_ratio,
+                             jc.direction, sc.stale_cycles, sc.hold_K1, sc.hold_K2, spec.dob)
+        dc, cc, node = spec.drive, spec.control, jc.node_id
+        self.dc, self.cc, self.node = dc, cc, node
+        self.id_hb = dc.message(f"Axis{node}_Heartbeat").frame_id
+        self.id_enc = dc.message(f"Axis{node}_Get_Encoder_Estimates").frame_id
+        self.id_acc = cc.message(f"AccRef_J{joint}").frame_id
+        self.id_ctl = cc.message(f"NodeStatus_{NODE_CONTROLLER}").frame_id
+        # what the kernel (or the in-process engine) delivers to this node
+        self.subscriptions = {"drive": [self.id_hb, self.id_enc], "control": [self.id_acc, self.id_ctl]}
+        self.lockstep = spec.lockstep
+        self.n = spec.cfg.cycles
+        self.bringup_timeout = sc.bringup_timeout_s
+        self.input_timeout = spec.cfg.runtime.lockstep_timeout_s if self.lockstep else sc.encoder_timeout_s
+        self.s = ServoState()
+        self.bringup = Bringup()
+        self.stage = Stage.WAIT_CONTROLLER
+        self.hb: Heartbeat | None = None
+        self.hb_fresh = False  # a heartbeat arrived since the last poll
+        self.acc_ref: tuple[int, float, bool, float] | None = None  # (counter, value, hold, rx time)
+        self.enc: list[can.Message] = []  # encoder frames not acted on yet
+        self.k = 0
+        self.t_enc_prev = 0.0  # receive time of the previous encoder frame
+        self.t_wait: float | None = None  # since when the current wait has lasted
+        self.t_poll = 0.0
+        self.holding = False
+        self.loop_lat: list[float] = []  # encoder(k-1) -> AccRef(k-1), s, since last taken
+        self.stale = self.late = self.corrupt = 0
+        self.status_counter = 0
+        self.frames: list[tuple[str, can.Message]] = []
+        self.events: list[tuple[str, dict]] = []
+        self._shut = False
+
+    # ------------------------------------------------------------------ outputs
+    def take(self) -> list[tuple[str, can.Message]]:
+        out, self.frames = self.frames, []
+        return out
+
+    def _fault(self, reason: str) -> NodeFault:
+        return NodeFault(self.name, self.k, reason)
+
+    def _drive(self, cmds) -> None:
+        for cmd in cmds:
+            if isinstance(cmd, SetInputTorque) and not self.bringup.torque_allowed and (
+                    cmd.torque != 0.0 or self.bringup.phase is Phase.WAIT_HEARTBEAT):
+                continue  # no torque to an axis not confirmed in closed loop; none at all if never armed
+            self.frames.append(("drive", command_frame(self.dc, self.node, cmd)))
+
+    # ------------------------------------------------------------------- inputs
+    def on_frame(self, bus: str, msg: can.Message) -> None:
+        fid = msg.arbitration_id
+        if fid == self.id_enc:
+            if self.stage is Stage.RUN:  # samples before the axis runs are not acted on
+                self.enc.append(msg)  # decoded when acted on: realtime skips most of a backlog
+        elif fid == self.id_acc:
+            try:
+                _, sig = self.cc.decode(fid, msg.data)
+            except DecodeError:
+                self.corrupt += 1  # counted, never applied
+                return
+            self.acc_ref = (int(sig["Counter"]), float(sig["AccRef"]), bool(sig["Hold"]), msg.timestamp)
+        elif fid == self.id_ctl:
+            try:
+                self.cc.check(fid, msg.data)
+            except DecodeError:
+                self.corrupt += 1
+                return
+            if self.stage is Stage.WAIT_CONTROLLER:
+                self.stage = Stage.BRINGUP
+                self.t_wait = None
+        elif fid == self.id_hb:
+            try:
+                _, sig = self.dc.decode(fid, msg.data)
+            except DecodeError:
+                self.corrupt += 1
+                return
+            self.hb, self.hb_fresh = Heartbeat(int(sig["Axis_Error"]), int(sig["Axis_State"])), True
+
+    def acc_ref_in(self) -> bool:
+        """AccRef(k-1) is in, for the sample to be acted on next (in realtime the freshest)."""
+        k = self.k + (len(self.enc) - 1 if self.enc and not self.lockstep else 0)
+        return self.acc_ref is not None and self.acc_ref[0] == (k - 1) & 0xFF
+
+    # ------------------------------------------------------------------ decisions
+    def next_wakeup(self) -> float | None:
+        if self.stage is Stage.DONE:
+            return None
+        if self.stage is Stage.BRINGUP:
+            return self.t_poll + 0.01  # the bring-up's own timeouts need polls without frames
+        return None if self.t_wait is None else self.t_wait + self._timeout()
+
+    def _timeout(self) -> float:
+        return 10 * self.bringup_timeout + 30 if self.stage is Stage.WAIT_CONTROLLER else self.input_timeout
+
+    def poll(self, now: float) -> None:
+        """Act on what has come in. Call it after every frame, and at `next_wakeup()`."""
+        self.t_poll = now
+        if self.t_wait is None:
+            self.t_wait = now
+        if self.stage is Stage.WAIT_CONTROLLER:
+            if now - self.t_wait > self._timeout():
+                raise self._fault("no heartbeat from the controller")
+            return
+        if self.stage is Stage.BRINGUP:
+            self._bringup(now)
+            if self.stage is not Stage.RUN:
+                return
+        if self.stage is Stage.RUN:
+            self._run(now)
+
+    def _bringup(self, now: float) -> None:
+        if not self.spec.torque_enabled:
+            self.events.append(("torque_disabled", {"axis": self.node, "message":
+                                                    "dry run: the axis stays idle and no torque is sent"}))
+            self._enter_run(now)
+            return
+        fresh, self.hb_fresh = (self.hb if self.hb_fresh else None), False
+        self.bringup, cmds = self.bringup.step(fresh, now, self.bringup_timeout)
+        self._drive(cmds)
+        if self.bringup.phase is Phase.FAULT:
+            raise self._fault(f"drive node {self.node} not driven: {self.bringup.reason}")
+        if self.bringup.phase is Phase.WAIT_HEARTBEAT and now - self.t_wait > 10 * self.bringup_timeout:
+            raise self._fault(f"no heartbeat from drive node {self.node}")
+        if self.bringup.phase is Phase.RUNNING:
+            self.events.append(("axis_running", {"axis": self.node}))
+            self._enter_run(now)
+
+    def _enter_run(self, now: float) -> None:
+        self.stage, self.t_wait, self.hb_fresh = Stage.RUN, now, False
+
+    def _run(self, now: float) -> None:
+        while self.stage is Stage.RUN:
+            if not self.enc:
+                if now - self.t_wait > self.input_timeout:
+                    raise self._fault(f"encoder estimate of drive node {self.node} missing")
+                return
+            if self.lockstep:
+                if self.k > 0 and not self.acc_ref_in():
+                    if now - self.t_wait > self.input_timeout:
+                        raise self._fault(f"no AccRef for cycle {self.k - 1} (lockstep timeout)")
+                    return
+                enc = self.enc.pop(0)
+            else:
+                enc = self._freshest()
+            self.t_wait = now
+            try:
+                _, sig = self.dc.decode(enc.arbitration_id, enc.data)
+            except DecodeError:
+                self.corrupt += 1  # the cycle waits for the next sample
+                continue
+            self._step(enc, sig, now)
+
+    def _freshest(self) -> can.Message:
+        """Realtime: only the newest sample is acted on. Older ones (a stall held us up) still
+        advance the DOB and the cycle count, so counters stay aligned with samples."""
+        *old, enc = self.enc
+        self.enc = []
+        for m in old:
+            try:
+                _, sig = self.dc.decode(m.arbitration_id, m.data)
+            except DecodeError:
+                self.corrupt += 1
+            else:
+                self.s = servo_skip(self.p, self.s, joint_from_encoder(self.p, sig["Pos_Estimate"],
+                                                                       sig["Vel_Estimate"])[1])
+            self.late += 1
+            self.k += 1
+        return enc
+
+    def _step(self, enc: can.Message, sig: dict, now: float) -> None:
+        k = self.k
+        q, q_dot = joint_from_encoder(self.p, sig["Pos_Estimate"], sig["Vel_Estimate"])
+        if k == 0:
+            acc, hold = 0.0, False
+        elif self.acc_ref_in():
+            self.loop_lat.append(self.acc_ref[3] - self.t_enc_prev)  # sample k-1 -> AccRef(k-1)
+            acc, hold = self.acc_ref[1], self.acc_ref[2]
+        else:
+            self.stale += 1
+            acc, hold = None, False
+        self.s, out = servo_step(self.p, self.s, ServoInputs(q, q_dot, acc, hold))
+        self.frames.append(("control", self.cc.joint_state(
+            self.j, k, Q=q, Qd=q_dot, TauDisHat=out.tau_dis_hat, Iq=out.i_q,
+            DobActive=int(self.p.dob_enabled), Saturated=int(out.saturated),
+            AccRefStale=int(out.acc_ref_stale and k > 0), Holding=int(out.holding),
+            DriveFault=int(not self.bringup.torque_allowed), EncoderLate=0)))
+        self._drive([SetInputTorque(motor_torque(self.p, out.tau_cmd))])
+        if self.hb is not None and self.spec.torque_enabled:  # a dry run never arms the axis
+            self.bringup, cmds = self.bringup.step(self.hb, now, self.bringup_timeout)
+            self._drive(cmds)
+        self.holding = out.holding
+        if k % 10 == 0:
+            self.status_counter += 1
+            self.frames.append(("control", self.cc.node_status(
+                servo_node(self.j), NodeRole.SERVO, NodeState.HOLD if out.holding else NodeState.RUN,
+                k, 0, self.stale, self.status_counter)))
+        self.t_enc_prev = enc.timestamp
+        self.k = k + 1
+        if self.k >= self.n:
+            self.stage = Stage.DONE
+
+    # ----------------------------------------------------------------- status
+    @property
+    def done(self) -> bool:
+        return self.stage is Stage.DONE
+
+    def status(self) -> dict:
+        state = "hold" if self.holding else self.stage.value
+        lat = sorted(self.loop_lat) or [0.0]
+        self.loop_lat.clear()
+        return {"state": "done" if self.done else state, "cycle": self.k, "stale": self.stale,
+                "late": self.late, "corrupt": self.corrupt,
+                "lat_p50_ms": round(1e3 * lat[len(lat) // 2], 3), "lat_max_ms": round(1e3 * lat[-1], 3)}
+
+    def shutdown(self) -> None:
+        """Torque off and the axis idle (IDLE is always safe; no torque frame to an axis never
+        armed). Safe to call twice: the commands go out once."""
+        if self._shut:
+            return
+        self._shut = True
+        armed = self.bringup.phase is not Phase.WAIT_HEARTBEAT
+        cmds: tuple[DriveCommand, ...] = SHUTDOWN_COMMANDS if armed else SHUTDOWN_COMMANDS[1:]
+        self._drive(cmds)
