@@ -67,13 +67,11 @@ def generate(path: Path, minutes: float) -> int:
 
 def cantools_loop(path: Path, limit: int) -> tuple[int, float]:
     """Decode up to `limit` frames one by one with cantools, from the log's own DBC."""
-    import cantools
-
-    from hil.analysis import load
+    from hil.analysis import LogView
+    from hil.logfile import load
 
     log = load(path)
-    dbs = {b: cantools.database.load_string(log.attachments[f"{b}.dbc"].decode(), database_format="dbc")
-           for b in ("control", "drive")}
+    dbs = LogView(log).dbs  # the log's own DBC attachments
     work = []
     for bus, by_id in log.buses.items():
         msgs = {m.frame_id: m for m in dbs[bus].messages}

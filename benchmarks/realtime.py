@@ -59,13 +59,12 @@ def bench_cycles(path: Path) -> dict:
     The servos count samples, so AccRef(c) answers the c-th sample. The emulator logs which
     cycles it skipped after a stall ("skipped" events), so the c-th sample's cycle is known
     exactly, and frames the recorder lost never shift the pairing."""
-    import cantools
-
-    from hil.analysis import decode_all, load, unwrap
+    from hil.analysis import LogView, by_cycle
+    from hil.logfile import load
 
     log = load(path)
-    db = cantools.database.load_string(log.attachments["control.dbc"].decode(), database_format="dbc")
-    ddb = cantools.database.load_string(log.attachments["drive.dbc"].decode(), database_format="dbc")
+    view = LogView(log)  # hil inspect's view: DBCs from the log, CRC-checked frames, counters unwrapped
+    db, ddb = view.dbs["control"], view.dbs["drive"]
     events = {e["event"]: e for e in log.events}
     missing = [name for name in ("schedule", "done") if name not in events]
     if missing:
@@ -94,14 +93,11 @@ def bench_cycles(path: Path) -> dict:
         ts[i[ok]] = np.fmin(ts[i[ok]], t[ok])
     done = np.full(n, -np.inf)
     for m in db.messages:
-        if m.name.startswith("AccRef_J") and m.frame_id in log.buses["control"]:
-            fr = log.buses["control"][m.frame_id]
-            # realtime: the frame times resolve gaps longer than the 8-bit counter
-            k = unwrap(decode_all(fr, m)["Counter"], fr.t, int(m.cycle_time * 1e6))
-            t = np.full(n, np.nan)
-            ok = (k >= 0) & (k < n)
-            t[k[ok]] = fr.t[ok]
-            done = np.maximum(done, t)  # NaN wherever any joint's AccRef is missing
+        d = view.decoded("control", m.name) if m.name.startswith("AccRef_J") else None
+        if d is not None:
+            # paired as hil inspect pairs them: by counter (in realtime unwrapped with the frame
+            # times, so gaps longer than the 8-bit counter never mispair); CRC failures left out
+            done = np.maximum(done, by_cycle(d[0].t, d[1].cycle, n))  # NaN wherever an AccRef is missing
     dropped = sum(st.get("kernel_dropped", 0) + st.get("unrecorded_at_stop", 0) for st in log.stats.values())
     return {"cycles": n_cycles, "sched": sched, "ts": ts, "done": done, "t0": t0, "emu": events["done"],
             "dropped": dropped}

@@ -41,9 +41,11 @@ class DobParams:
         # precomputed products, so a step costs only what the firmware would spend
         object.__setattr__(self, "_c", {
             "a": a, "bi": (1.0 - a) * self.K_tn, "b0": b0 * Jg, "b1": b1 * Jg, "Jg": Jg})
+        object.__setattr__(self, "foh", (b0, b1))
 
     @property
     def a(self) -> float:
+        """The low-pass pole, exp(-g T)."""
         return self._c["a"]
 
 

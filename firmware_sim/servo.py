@@ -37,9 +37,9 @@ class ServoParams:
     tau_max: float  # N m, joint side
     gear_ratio: float
     direction: int
-    stale_cycles: int = 20
-    hold_K1: float = 60.0
-    hold_K2: float = 900.0
+    stale_cycles: int  # the bench's default lives in its config (`servo.stale_cycles`)
+    hold_K1: float
+    hold_K2: float
     dob_enabled: bool = True
 
     @cached_property

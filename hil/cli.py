@@ -93,6 +93,9 @@ def up(
     check: Annotated[bool, typer.Option("--check", help="at the end, apply the scenario's limits to "
                                         "the log, as `hil check` does")] = False,
     junit: Annotated[Optional[Path], typer.Option("--junit", help="with --check: JUnit XML here")] = None,
+    engine: Annotated[str, typer.Option("--engine", help="processes: one OS process a node on real buses; "
+                                        "inproc: every node core in one process, lockstep, for fast "
+                                        "campaigns")] = "processes",
 ) -> None:
     """Start the whole bench, show live status, stop cleanly at the end or on Ctrl-C."""
     from hil.runtime.spec import BenchSpec
@@ -100,6 +103,11 @@ def up(
     from hil.runtime.supervisor import Supervisor
 
     try:
+        if engine not in ("processes", "inproc"):
+            raise HilError(f"--engine {engine}: expected processes or inproc")
+        if engine == "inproc" and (rt or no_emulator):
+            raise HilError("--engine inproc runs the emulator in lockstep: it takes neither --rt nor --no-emulator")
+        lockstep = lockstep or engine == "inproc"  # lockstep by nature
         cfg = _load(scenario, duration, seed)
         check_robot(cfg)
         torque = enable_torque or not no_emulator
@@ -108,24 +116,33 @@ def up(
         if not torque:
             typer.echo("hil: torque disabled: the drives stay idle (a dry run); pass --enable-torque to "
                        "arm them", err=True)
-        for rb in spec.buses.values():
+        for rb in spec.buses.values() if engine == "processes" else ():
             if rb.notice:
                 typer.echo(f"hil: {rb.notice}", err=True)
-        spec.probe()
+        if engine == "processes":
+            spec.probe()
         stamp = time.strftime("%Y%m%d-%H%M%S")
         path = out / f"{cfg.name}-{stamp}{'-nodob' if no_dob else ''}.mcap"
+        where = ("in-process engine" if engine == "inproc" else
+                 ", ".join(rb.describe() for rb in spec.buses.values()))
         typer.echo(f"hil: {cfg.name}: {cfg.cycles} cycles of {cfg.period_s * 1e3:g} ms, "
-                   f"{'lockstep' if lockstep else 'realtime'}, "
-                   + ", ".join(rb.describe() for rb in spec.buses.values()), err=True)
+                   f"{'lockstep' if lockstep else 'realtime'}, {where}", err=True)
         tty = sys.stderr.isatty()
 
         def show(s: dict) -> None:
-            line = (f"cycle {s['cycle']}/{s['cycles']}  {s['rate']:.0f} cycles/s  misses {s['late']}  "
-                    f"stale {s['stale']}  loop latency p50 {s['lat_p50_ms']:.2f} ms max {s['lat_max_ms']:.2f} ms")
+            line = f"cycle {s['cycle']}/{s['cycles']}  {s['rate']:.0f} cycles/s"
+            if "late" in s:
+                line += (f"  misses {s['late']}  stale {s['stale']}  loop latency p50 {s['lat_p50_ms']:.2f} ms "
+                         f"max {s['lat_max_ms']:.2f} ms")
             if tty:
                 typer.echo("\r" + line.ljust(100), nl=False, err=True)
 
-        res = Supervisor(spec, scenario, _overrides(duration, seed), path, show, emulator=not no_emulator).run()
+        if engine == "inproc":
+            from hil.runtime.inproc import InprocEngine
+
+            res = InprocEngine(spec, path, show).run()
+        else:
+            res = Supervisor(spec, scenario, _overrides(duration, seed), path, show, emulator=not no_emulator).run()
     except HilError as err:
         _fail(err)
     if tty:
@@ -147,15 +164,19 @@ def up(
 
 def _check_log(log: Path, limits: Path | None, junit: Path | None, to_stderr: bool = False) -> int:
     from hil.analysis import inspect_log
-    from hil.tools.check import check_report, limits_for, write_junit
+    from hil.logfile.reader import unreadable
+    from hil.tools.check import check_report, integrity_results, limits_for, write_junit
 
     try:
         report = inspect_log(log)
-        results = check_report(report, limits_for(report, limits))
+        # a damaged, cut-short or incomplete log fails whatever its limits say
+        results = check_report(report, limits_for(report, limits)) + integrity_results(report)
         if junit is not None:
             write_junit(results, junit, suite=f"hil check {log.name}")
     except (HilError, OSError) as err:
         _fail(err)
+    except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
+        _fail(unreadable(log, err) if not STATE["debug"] else err)
     for r in results:
         typer.echo(("PASS " if r.ok else "FAIL ") + r.describe(), err=to_stderr)
     failed = [r for r in results if not r.ok]
@@ -234,6 +255,10 @@ def inspect(
             report = inspect_log(log)
     except HilError as err:
         _fail(err)
+    except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
+        from hil.logfile.reader import unreadable
+
+        _fail(unreadable(log, err) if not STATE["debug"] else err)
     typer.echo(json.dumps(report, indent=2) if as_json else render_text(report))
 
 
@@ -261,6 +286,10 @@ def plot(
         paths, skipped = plot_log(log, out)
     except HilError as err:
         _fail(err)
+    except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
+        from hil.logfile.reader import unreadable
+
+        _fail(unreadable(log, err) if not STATE["debug"] else err)
     for p in paths:
         typer.echo(str(p))
     for why in skipped:
@@ -281,6 +310,10 @@ def export(
         n = export_log(log, fmt, out, bus)
     except HilError as err:
         _fail(err)
+    except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
+        from hil.logfile.reader import unreadable
+
+        _fail(unreadable(log, err) if not STATE["debug"] else err)
     typer.echo(f"hil export: {n} frames -> {out}", err=True)
 
 

@@ -301,10 +301,13 @@ def test_worst_case_bits_as_canbusload():
 def test_load_pct_of_a_known_log(clean):
     _, frames, r = clean
     drive = r["buses"]["drive"]
-    # per cycle 3 encoder estimates (8 bytes, 132 bits) and 3 torques (4 bytes, 92 bits); every
-    # 10th cycle 3 heartbeats (8 bytes): bits per 1 ms over 1 Mbit/s
+    # per cycle 3 encoder estimates (8 bytes, 132 bits) and 3 torques (as long as the DBC lays
+    # them out: 4 bytes are 92 bits, 8 bytes 132); every 10th cycle 3 heartbeats (8 bytes): bits
+    # per 1 ms over 1 Mbit/s
     assert drive["frames"] == N * 6 + N // 10 * 3
-    assert drive["load_pct"] == pytest.approx(100 * (3 * 132 + 3 * 92 + 3 * 132 / 10) * 1e3 / 1e6)
+    torque = len(find(frames, "Axis0_Set_Input_Torque", 0)["msg"].data)
+    assert drive["load_pct"] == pytest.approx(100 * (3 * 132 + 3 * frame_bits(torque, False, False, 10**6, None)
+                                                     + 3 * 132 / 10) * 1e3 / 1e6)
     assert drive["messages"]["Axis0_Get_Encoder_Estimates"]["bits_worst"] == 132
     # exact: every frame's own bit stream (the reference), all frames (fewer than the sample)
     bits = [can_bitstream(f["msg"].arbitration_id, bytes(f["msg"].data)).nominal_equivalent(1_000_000, None)

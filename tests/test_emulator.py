@@ -225,7 +225,8 @@ def test_plant_pll_converges_for_constant_velocity():
     plant.v[:] = [0.5, 0.0, 0.0]  # base yaw spins freely; shoulder and elbow braked
     enabled = np.array([True, False, False])
     sp = ServoParams(J_n=1.2, K_tn=10.0, g=700.0, T=cfg.period_s, tau_max=60.0,
-                     gear_ratio=cfg.joints[0].gear_ratio, direction=-1)
+                     gear_ratio=cfg.joints[0].gear_ratio, direction=-1, stale_cycles=cfg.servo.stale_cycles,
+                     hold_K1=cfg.servo.hold_K1, hold_K2=cfg.servo.hold_K2)
     vm_true = -1 * 0.5 * 100.0 / (2 * math.pi)  # motor rev/s
     cpr = cfg.joints[0].plant.encoder_cpr
     vel, qs, qds = [], [], []
@@ -253,8 +254,9 @@ def test_sample_tau_dis_is_eq3():
     cfg.joints[1].direction = -1
     plant = make_plant(cfg)
     plant.v[:] = [0.2, -0.3, 0.4]
-    sps = [ServoParams(j.J_n, j.K_tn, j.g, cfg.period_s, j.tau_max, j.gear_ratio, j.direction)
-           for j in cfg.joints]
+    sc = cfg.servo
+    sps = [ServoParams(j.J_n, j.K_tn, j.g, cfg.period_s, j.tau_max, j.gear_ratio, j.direction, sc.stale_cycles,
+                       sc.hold_K1, sc.hold_K2) for j in cfg.joints]
     T = cfg.period_s
     for k in range(5):
         tau_nominal = np.array([5.0, -20.0 + 3 * k, -8.0])  # K_tn i_q, joint side

@@ -9,9 +9,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from hil.analysis import load
+from hil.logfile import load
 from hil.errors import HilError
-from hil.analysis import paired
+from hil.analysis.pairing import paired
 from hil.tools.plot import RunData, _fk, _Skip, nice_unit, plot_log, render
 from tests.conftest import run_hil
 
@@ -149,3 +149,57 @@ def test_paired_counters_wrap_and_gaps():
     k, (ia, ib) = paired(a, b)
     assert len(k) == 598 and k[0] == 0 and k[-1] == 599
     assert (a[ia] == b[ib]).all() and 3 not in k and 300 not in k
+
+
+# ------------------------------------------------------------------ plot agrees with inspect
+def test_figures_show_inspects_numbers(log_path, log):
+    """The arrays the figures draw give the figures `hil inspect` reports on the same log."""
+    import numpy as np
+
+    from hil.analysis import _stats_ms, inspect_log
+    from hil.tools.plot import bus_load_windows, fig_joints, latencies
+
+    rep = inspect_log(log_path)
+    rd = RunData.from_log(log)
+    # joint deviation: the lines of the deviation panels, back in rad
+    dev = rep["deviation"]["joint"]
+    f, _unit = nice_unit(max(d["max"] for d in dev.values()), "rad")
+    fig = fig_joints(rd)
+    panels = [ax for ax in fig.get_axes() if ax.get_ylabel().startswith("deviation")]
+    assert len(panels) == len(rd.joints) == len(dev)
+    for ax, name in zip(panels, rd.joints):
+        e = np.asarray(ax.get_lines()[0].get_ydata()) / f
+        assert np.max(np.abs(e)) == pytest.approx(dev[name]["max"], rel=1e-12)
+        assert np.sqrt(np.mean(e ** 2)) == pytest.approx(dev[name]["rms"], rel=1e-9)
+        assert abs(e[-1]) == pytest.approx(dev[name]["final"], rel=1e-12)
+    # latencies: the histograms' samples
+    node, loop = latencies(rd)
+    assert _stats_ms(loop) == pytest.approx(rep["timing"]["loop_latency_ms"])
+    for j, name in enumerate(rd.joints):
+        assert _stats_ms(node[f"servo{j} ({name})"]) == pytest.approx(rep["timing"]["node_latency_ms"][f"servo{j}"])
+    assert _stats_ms(node["controller"]) == pytest.approx(rep["timing"]["node_latency_ms"]["controller"])
+    # bus load: the stacked windows' peak is inspect's peak in 10 ms windows
+    for bus, d in bus_load_windows(rd).items():
+        assert float(np.max(d["total"])) == pytest.approx(rep["buses"][bus]["peak_load_pct"], rel=1e-9)
+
+
+def test_plot_leaves_out_frames_that_fail_their_crc(log):
+    """A JointState frame with a flipped byte is in neither inspect's nor plot's series."""
+    import numpy as np
+
+    from hil.analysis.deviation import joint_series
+
+    rd = RunData.from_log(log)
+    m = rd.dbs["control"].get_message_by_name("JointState_J0")
+    fr = log.buses["control"][m.frame_id]
+    saved = fr.data.copy()
+    n_good = len(joint_series(rd, 0)[0])
+    try:
+        fr.data[10, 3] ^= 0x40  # Q's top byte: +-1073 rad if anyone used it; the CRC now fails
+        bad = RunData.from_log(log)
+        k, qc, q, *_ = joint_series(bad, 0)
+        assert len(k) == n_good - 1
+        assert np.max(np.abs(qc - q)) < 1.0
+        assert bad.decoded("control", "JointState_J0")[0].t.shape[0] == len(fr.t) - 1
+    finally:
+        fr.data[:] = saved

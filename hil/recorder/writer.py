@@ -20,9 +20,7 @@ from __future__ import annotations
 import json
 import math
 import platform
-import struct
 import time
-from array import array
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,26 +31,23 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from hil import __version__
 from hil import config as config_mod
 from hil.errors import DecodeError
+from hil.logfile.names import (
+    CONFIG_YAML,
+    CONTROL_DBC,
+    DRIVE_DBC,
+    EVENT_SCHEMA,
+    EVENTS_TOPIC,
+    RAW_SCHEMA,
+    ROBOT_URDF,
+    RUN_METADATA,
+    STATS_METADATA,
+    dbc_topic,
+    packed_topic,
+    raw_topic,
+)
+from hil.logfile.packed import PACKED_BATCH, PACKED_ENCODING, PACKED_LAYOUT, PackedBatch
 from hil.protocol.codec import _Codec, dbc_text
 from hil.runtime.spec import BenchSpec
-
-RAW_SCHEMA = {
-    "type": "object",
-    "title": "hil.CanFrame",
-    "properties": {
-        "id": {"type": "integer", "description": "arbitration id"},
-        "is_extended": {"type": "boolean"},
-        "is_fd": {"type": "boolean"},
-        "dlc": {"type": "integer", "description": "payload length in bytes"},
-        "data": {"type": "array", "items": {"type": "integer", "minimum": 0, "maximum": 255}},
-    },
-}
-EVENT_SCHEMA = {
-    "type": "object",
-    "title": "hil.Event",
-    "properties": {"event": {"type": "string"}, "node": {"type": "string"}, "cycle": {"type": "integer"},
-                   "message": {"type": "string"}},
-}
 
 
 def _json_template(msg) -> tuple[tuple[str, ...], str]:
@@ -85,42 +80,6 @@ def _signal_schema(msg) -> dict:
 
 
 BYTE_TEXT = [str(b) for b in range(256)]  # a byte's JSON text, looked up: 2x faster than str() each
-
-PACKED_ENCODING = "hil-packed-v2"
-PACKED_LAYOUT = (
-    "hil-packed-v2, all little-endian: magic 'HPK2', u32 number of blocks, then per block (one "
-    "frame id): u32 id, u8 flags (bit0 extended, bit1 FD, bit2 BRS), u8 payload length L, "
-    "u32 count n, int64 log_time_ns[n], u8 payload[n * L]. Within a block frames are in "
-    "receive order. The same frames as /can/<bus>, batched by id so analysis maps them "
-    "straight into numpy arrays instead of parsing JSON per frame.")
-PACKED_BATCH = 65536  # large: a batch fills (most of) a chunk, so analysis opens few chunks
-
-
-class PackedBatch:
-    """A bus's frames gathered, per frame id, for the columnar `/hil/packed/<bus>` channel."""
-
-    def __init__(self):
-        self.blocks: dict[tuple[int, int, int], tuple[array, bytearray]] = {}
-        self.n = 0
-        self.t_last = 0
-
-    def add(self, t: int, frame_id: int, flags: int, data: bytes) -> None:
-        key = (frame_id, flags, len(data))
-        block = self.blocks.get(key)
-        if block is None:
-            block = self.blocks[key] = (array("q"), bytearray())
-        block[0].append(t)
-        block[1].extend(data)
-        self.n += 1
-        self.t_last = t
-
-    def take(self) -> tuple[int, bytes]:
-        parts = [b"HPK2", struct.pack("<I", len(self.blocks))]
-        for (fid, flags, length), (ts, payload) in self.blocks.items():
-            parts += [struct.pack("<IBBI", fid, flags, length, len(ts)), ts.tobytes(), bytes(payload)]
-        out = (self.t_last, b"".join(parts))
-        self.__init__()
-        return out
 
 
 @dataclass
@@ -159,23 +118,23 @@ class MCAPRecorder(can.Listener):
         self.codecs = codecs
         self.stats = {name: BusStats() for name in codecs}
         raw_schema = self._schema("hil.CanFrame", RAW_SCHEMA)
-        self._raw = {name: self._channel(f"/can/{name}", raw_schema) for name in codecs}
+        self._raw = {name: self._channel(raw_topic(name), raw_schema) for name in codecs}
         packed_schema = foxglove.Schema(name="hil.PackedFrames", encoding=PACKED_ENCODING,
                                         data=PACKED_LAYOUT.encode())
-        self._packed = {name: foxglove.Channel(f"/hil/packed/{name}", schema=packed_schema,
+        self._packed = {name: foxglove.Channel(packed_topic(name), schema=packed_schema,
                                                message_encoding=PACKED_ENCODING, context=self._ctx).base
                         for name in codecs}
         self._batch = {name: PackedBatch() for name in codecs}
-        self._ev = self._channel("/hil/events", self._schema("hil.Event", EVENT_SCHEMA))
+        self._ev = self._channel(EVENTS_TOPIC, self._schema("hil.Event", EVENT_SCHEMA))
         self._dec: dict[tuple[str, int], tuple[object, str, int | None]] = {}
         for name, c in codecs.items():
             for m in c.db.messages:
                 names, tmpl = _json_template(m)
                 self._dec[(name, m.frame_id)] = (
-                    self._channel(f"/dbc/{name}/{m.name}", self._schema(f"dbc.{m.name}", _signal_schema(m))),
+                    self._channel(dbc_topic(name, m.name), self._schema(f"dbc.{m.name}", _signal_schema(m))),
                     tmpl, names.index("Cycle") if m.name == "SimTick" else None)  # SimTick: lockstep progress
         self._raw_head: dict[tuple, str] = {}  # the raw JSON up to the data, per kind of frame
-        self._w.write_metadata("hil.run", metadata)
+        self._w.write_metadata(RUN_METADATA, metadata)
         now = time.time_ns()
         for fname, (media, data) in attachments.items():
             self._w.attach(log_time=now, create_time=now, name=fname, media_type=media, data=data)
@@ -241,7 +200,7 @@ class MCAPRecorder(can.Listener):
         self._closed = True
         for name in self._batch:
             self._flush_packed(name)
-        self._w.write_metadata("hil.stats", {name: json.dumps(vars(st)) for name, st in self.stats.items()})
+        self._w.write_metadata(STATS_METADATA, {name: json.dumps(vars(st)) for name, st in self.stats.items()})
         self._w.close()
 
 
@@ -279,8 +238,8 @@ def run_attachments(spec: BenchSpec) -> dict[str, tuple[str, bytes]]:
 
     cfg = spec.cfg
     return {
-        "control.dbc": ("text/x-dbc", dbc_text(spec.control.db).encode()),
-        "drive.dbc": ("text/x-dbc", dbc_text(spec.drive.db).encode()),
-        "config.yaml": ("application/yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False).encode()),
-        "robot.urdf": ("application/xml", config_mod.urdf_path(cfg).read_bytes()),
+        CONTROL_DBC: ("text/x-dbc", dbc_text(spec.control.db).encode()),
+        DRIVE_DBC: ("text/x-dbc", dbc_text(spec.drive.db).encode()),
+        CONFIG_YAML: ("application/yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False).encode()),
+        ROBOT_URDF: ("application/xml", config_mod.urdf_path(cfg).read_bytes()),
     }

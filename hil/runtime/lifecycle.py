@@ -100,28 +100,6 @@ class Status:
         self._emit({"node": self.node, "type": "event", "event": event, **fields})
 
 
-def wait_for(bus: can.BusABC, accept: Callable[[can.Message], bool], timeout_s: float,
-             stop: StopFlag, on_other: Callable[[can.Message], None] | None = None,
-             poll_s: float = 0.05, idle: Callable[[], None] | None = None) -> can.Message | None:
-    """Receive until `accept(msg)`; other frames go to `on_other`. None on timeout or stop.
-    `idle` runs whenever a poll times out (a node keeps heartbeating while it waits)."""
-    deadline = time.monotonic() + timeout_s
-    while not stop:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return None
-        msg = bus.recv(timeout=min(left, poll_s))
-        if msg is None:
-            if idle is not None:
-                idle()
-            continue
-        if accept(msg):
-            return msg
-        if on_other is not None:
-            on_other(msg)
-    return None
-
-
 def drain(bus: can.BusABC, handle: Callable[[can.Message], None], limit: int = 10_000,
           until: Callable[[], bool] | None = None) -> int:
     """Handle every frame already queued, without blocking; or, with `until`, stop as soon as

@@ -3,7 +3,7 @@ buses, the mode, and the codecs built from the resolved DBCs."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import can
@@ -22,7 +22,6 @@ class BenchSpec:
     dob: bool = True
     torque_enabled: bool = True
     rt: bool = False
-    extra: dict = field(default_factory=dict)
 
     @classmethod
     def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> "BenchSpec":

@@ -247,3 +247,33 @@ def write_junit(results: list[CheckResult], path: Path, suite: str) -> None:
         tree.write(path, encoding="utf-8", xml_declaration=True)
     except OSError as exc:
         raise HilError(f"{path}: cannot write the JUnit file ({exc.strerror or exc})") from None
+
+
+# ------------------------------------------------------------------ the log itself
+def integrity_results(report: dict) -> list[CheckResult]:
+    """Failures of the log itself, which no limit can pass: damaged chunks, a log cut short, and
+    fewer cycles than the run's scenario asked for (`run.cycles`, hil.run's `cycles`). Empty for
+    an intact, complete log (so its check lists only its limits)."""
+    out: list[CheckResult] = []
+    integ = report.get("integrity") or {}
+    damaged = integ.get("damaged_chunks") or []
+    if damaged:
+        from hil.logfile.model import channels_text
+
+        where = ", ".join(f"byte {d.get('offset')} ({channels_text(d.get('channels') or [])})"
+                          for d in damaged[:4]) + (" ..." if len(damaged) > 4 else "")
+        out.append(CheckResult("integrity.damaged_chunks", "integrity.damaged_chunks", "==", 0.0,
+                               float(len(damaged)), False, f"the log has damaged chunks: {where}"))
+    if integ.get("truncated"):
+        out.append(CheckResult("integrity.truncated", "integrity.truncated", "==", 0.0, 1.0, False,
+                               "the log was cut short (no summary: the recorder did not finalize it)"))
+    run = report.get("run") if isinstance(report.get("run"), dict) else {}
+    try:
+        expected = int(run.get("cycles")) if run.get("cycles") is not None else None
+    except (TypeError, ValueError):
+        expected = None
+    cycles = report.get("cycles")
+    if expected is not None and isinstance(cycles, int) and cycles < expected:
+        out.append(CheckResult("cycles", "cycles", ">=", float(expected), float(cycles), False,
+                               f"the log holds {cycles} of the scenario's {expected} cycles"))
+    return out

@@ -10,10 +10,11 @@ Five figures, each skipped with a reason when the log cannot support it:
    the controller, and the loop latency sample -> last AccRef of the cycle;
 5. bus load per bus in 10 ms windows, stacked by message family, with the 100 % line.
 
-Frames of one cycle are paired by their unwrapped 8-bit E2E counters (in realtime logs with the
-frame times, so long losses do not mispair), as `hil inspect` does.
-The sample instant of cycle k is the first axis's k-th encoder estimate on the drive bus
-(as in `hil.analysis.inspect_log`). Nothing here reads the repo: DBCs, config and URDF come
+The figures read the log through `hil.analysis.LogView`, as `hil inspect` does, and take their
+series from the same steps (`joint_series`, `task_series`, `dob_series`, `CycleTimes`, the
+`CycleClock`'s windows): frames that fail their E2E CRC are left out, frames of one cycle are
+paired by their unwrapped counters, and the sample instant of cycle k is the first axis's k-th
+encoder estimate on the drive bus. So a figure shows the numbers `hil inspect` reports. Nothing here reads the repo: DBCs, config and URDF come
 from the log's attachments. Figures are drawn on `matplotlib.figure.Figure` (Agg, no pyplot
 state), so this is safe to call from any thread or process.
 """
@@ -22,14 +23,16 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from hil.analysis import (WINDOW_S, Frames, Log, decode_all, frame_bits, group_slot, load, paired_cycles,
-                          slot_signals, tool_states)
+from hil.analysis import WINDOW_S, CycleTimes, LogView, frame_bits
+from hil.analysis.busload import window_loads
+from hil.analysis.deviation import joint_series, task_series
+from hil.analysis.dob import dob_series
 from hil.errors import HilError
+from hil.logfile import CONFIG_YAML, ROBOT_URDF, Log, load
 
 DPI = 150
 SIM_ONLY = ("SimTruth", "SimTick")  # frames the emulator adds; absent with real drives
@@ -40,44 +43,15 @@ class _Skip(Exception):
 
 
 # ------------------------------------------------------------------ data access
-@dataclass
-class RunData:
-    """The decoded view of a log that the figures share (decoders cached per message)."""
-
-    log: Log
-    dbs: dict = field(default_factory=dict)
-    why_no_db: dict[str, str] = field(default_factory=dict)  # bus -> why its DBC is not there
-    _cache: dict = field(default_factory=dict)
+class RunData(LogView):
+    """The decoded view of a log that the figures share: `hil inspect`'s (`LogView`), plus the
+    scenario's limits and a label."""
 
     @classmethod
     def from_log(cls, log: Log) -> RunData:
-        import cantools
-
-        rd = cls(log)
-        for bus, att in (("control", "control.dbc"), ("drive", "drive.dbc")):
-            raw = log.attachments.get(att)
-            if raw is None:
-                rd.why_no_db[bus] = f"no {att} attachment"
-                continue
-            try:
-                rd.dbs[bus] = cantools.database.load_string(raw.decode(), database_format="dbc")
-            except Exception as exc:  # noqa: BLE001 - a corrupt attachment degrades like a missing one
-                rd.why_no_db[bus] = f"the {att} attachment does not parse ({exc.__class__.__name__})"
-        return rd
+        return cls(log)
 
     # run metadata
-    @property
-    def period(self) -> float:
-        return float(self.log.meta.get("period_s", "0.001"))
-
-    @property
-    def joints(self) -> list[str]:
-        return json.loads(self.log.meta.get("joints", "[]"))
-
-    @property
-    def bus_cfg(self) -> dict:
-        return json.loads(self.log.meta.get("buses", "{}"))
-
     @property
     def limits(self) -> list[dict]:
         try:
@@ -104,39 +78,14 @@ class RunData:
             raise _Skip(f"{what}: {why}, {bus} frames cannot be decoded")
         return db
 
-    def msg(self, bus: str, name: str) -> tuple[Frames, dict[str, np.ndarray]] | None:
-        """Frames and decoded signals of one message, or None if the DBC or the frames are absent."""
-        key = (bus, name)
-        if key not in self._cache:
-            self._cache[key] = None
-            db = self.dbs.get(bus)
-            if db is not None:
-                try:
-                    m = db.get_message_by_name(name)
-                except KeyError:
-                    m = None
-                fr = self.log.buses.get(bus, {}).get(m.frame_id) if m is not None else None
-                if fr is not None and len(fr.t):
-                    # realtime: the frame times resolve counter gaps longer than 8 bits (as inspect)
-                    realtime = self.log.meta.get("mode") != "lockstep"
-                    self._cache[key] = (fr, decode_all(fr, m, int(m.cycle_time * 1e6)
-                                                       if realtime and m.cycle_time else None))
-        return self._cache[key]
+    def msg(self, bus: str, name: str):
+        """Frames and decoded signals of one message (without those failing their CRC), or None."""
+        return self.decoded(bus, name)
 
-    def grouped(self, base: str, j: int, first: str) -> tuple[Frames, dict[str, np.ndarray]] | None:
-        """Joint j's signals of a grouped frame, slot suffixes removed (see analysis.group_slot)."""
-        where = group_slot(self.dbs.get("control"), base, j, first)
-        d = self.msg("control", where[0]) if where else None
-        return (d[0], slot_signals(d[1], where[1])) if d else None
-
-    def sample_t(self) -> np.ndarray | None:
-        """Sample instant of every cycle (ns): the first axis's encoder estimates on the drive bus."""
-        db = self.dbs.get("drive")
-        if db is None:
-            return None
-        ids = sorted(m.frame_id for m in db.messages if m.name.endswith("Get_Encoder_Estimates"))
-        fr = self.log.buses.get("drive", {}).get(ids[0]) if ids else None
-        return fr.t if fr is not None and len(fr.t) else None
+    def samples(self) -> np.ndarray | None:
+        """Sample instant of every cycle (ns), None without encoder-estimate frames."""
+        ts = self.sample_t()
+        return ts if len(ts) else None
 
 
 def family(name: str) -> str:
@@ -207,17 +156,16 @@ def fig_joints(rd: RunData):
         raise _Skip(f"{what}: the log's metadata names no joints")
     series = []
     for j, name in enumerate(rd.joints):
-        js = rd.msg("control", f"JointState_J{j}")
-        mon = rd.grouped("MonitorJoint", j, "QCmd")
-        if js is None:
+        if rd.msg("control", f"JointState_J{j}") is None:
             raise _Skip(f"{what}: no JointState_J{j} frames")
-        if mon is None:
+        s = joint_series(rd, j)
+        if s is None:
             raise _Skip(f"{what}: no MonitorJoint frames (joint commands are only sent in "
                         "joint-space control)")
-        k, (iq, im) = paired_cycles(js[1].cycle, mon[1].cycle)
+        k, qc, q, _qdc, _qd = s
         if len(k) == 0:
             raise _Skip(f"{what}: JointState_J{j} and MonitorJoint share no cycle")
-        series.append((name, k * rd.period, mon[1]["QCmd"][im], js[1]["Q"][iq]))
+        series.append((name, k * rd.period, qc, q))
     emax = max(float(np.max(np.abs(qc - q))) for _, _, qc, q in series)
     f, unit = nice_unit(emax, "rad")
 
@@ -256,7 +204,7 @@ def _fk(rd: RunData, what: str):
     config.yaml's robot.tool_frame; without config.yaml 'tool0' is assumed, as hil inspect does."""
     import pinocchio as pin
 
-    urdf = rd.log.attachments.get("robot.urdf")
+    urdf = rd.log.attachments.get(ROBOT_URDF)
     if urdf is None:
         raise _Skip(f"{what}: no robot.urdf attachment, forward kinematics is impossible")
     try:
@@ -264,7 +212,7 @@ def _fk(rd: RunData, what: str):
     except Exception as exc:  # noqa: BLE001 - Pinocchio raises bare RuntimeError/ValueError
         raise _Skip(f"{what}: the robot.urdf attachment does not load in Pinocchio ({exc})") from None
     note = ""
-    cfg = rd.log.attachments.get("config.yaml")
+    cfg = rd.log.attachments.get(CONFIG_YAML)
     if cfg is not None:
         import yaml
 
@@ -290,16 +238,12 @@ def fig_task(rd: RunData):
     js = [rd.msg("control", f"JointState_J{j}") for j in range(len(rd.joints))]
     if not js or any(x is None for x in js):
         raise _Skip(f"{what}: JointState frames missing for some joint")
-    pin, model, data, fid, tool, note = _fk(rd, what)
-    k, idx = paired_cycles(task[1].cycle, *[x[1].cycle for x in js])
+    from hil.kinematics import Kinematics
+
+    _pin, model, _data, _fid, tool, note = _fk(rd, what)
+    k, X, V, Xc, Vc, _singular = task_series(rd, Kinematics(model, tool))
     if len(k) == 0:
         raise _Skip(f"{what}: MonitorTask and JointState share no cycle")
-    it = idx[0]
-    Q = np.stack([x[1]["Q"][i] for x, i in zip(js, idx[1:])], axis=1)
-    Qd = np.stack([x[1]["Qd"][i] for x, i in zip(js, idx[1:])], axis=1)
-    X, V = tool_states(model, data, fid, Q, Qd)
-    Xc = np.stack([task[1][s][it] for s in ("XCmd", "YCmd", "ZCmd")], axis=1)
-    Vc = np.stack([task[1][s][it] for s in ("XdCmd", "YdCmd", "ZdCmd")], axis=1)
     t = k * rd.period
     ep = np.linalg.norm(Xc - X, axis=1)
     ev = np.linalg.norm(Vc - V, axis=1)
@@ -366,16 +310,14 @@ def fig_dob(rd: RunData):
     rd.need_db("control", what)
     series = []
     for j, name in enumerate(rd.joints):
-        js = rd.msg("control", f"JointState_J{j}")
-        tr = rd.grouped("SimTruth", j, "QTrue")
-        if tr is None:
+        if rd.grouped("SimTruth", j, "QTrue") is None:
             raise _Skip(f"{what}: no SimTruth frames (real drives carry no ground truth)")
-        if js is None:
+        if rd.msg("control", f"JointState_J{j}") is None:
             raise _Skip(f"{what}: no JointState_J{j} frames")
-        k, (iq, it) = paired_cycles(js[1].cycle, tr[1].cycle)
+        k, tau, hat, _streams = dob_series(rd, j)
         if len(k) == 0:
             raise _Skip(f"{what}: JointState_J{j} and SimTruth share no cycle")
-        series.append((name, k * rd.period, tr[1]["TauDis"][it], js[1]["TauDisHat"][iq]))
+        series.append((name, k * rd.period, tau, hat))
     if not series:
         raise _Skip(f"{what}: the log's metadata names no joints")
     dob_off = rd.log.meta.get("dob") == "false"
@@ -423,42 +365,23 @@ def latencies(rd: RunData, what: str = "latency histograms") -> tuple[dict[str, 
     controller: last JointState(k) -> last AccRef(k); loop: sample k -> last AccRef(k)."""
     rd.need_db("control", what)
     rd.need_db("drive", what)
-    ts = rd.sample_t()
-    if ts is None:
+    if rd.samples() is None:
         raise _Skip(f"{what}: no encoder-estimate frames on the drive bus (the sample instants)")
-    node: dict[str, np.ndarray] = {}
-    js_t, acc_t = [], []
-    for j in range(len(rd.joints)):
-        js = rd.msg("control", f"JointState_J{j}")
-        acc = rd.msg("control", f"AccRef_J{j}")
-        if js is not None:
-            k = js[1].cycle
-            ok = (k >= 0) & (k < len(ts))
-            node[f"servo{j} ({rd.joints[j]})"] = js[0].t[ok] - ts[k[ok]]
-            js_t.append(js)
-        if acc is not None:
-            acc_t.append(acc)
-    if not node and not acc_t:
+    present = [j for j in range(len(rd.joints)) if rd.msg("control", f"JointState_J{j}") is not None]
+    if not present and all(rd.msg("control", f"AccRef_J{j}") is None for j in range(len(rd.joints))):
         raise _Skip(f"{what}: no JointState or AccRef frames")
-    loop = np.array([], dtype=np.int64)
-    if acc_t:
-        k, idx = paired_cycles(*[a[1].cycle for a in acc_t])
-        last_acc = np.max(np.stack([a[0].t[i] for a, i in zip(acc_t, idx)]), axis=0)
-        ok = k < len(ts)
-        loop = last_acc[ok] - ts[k[ok]]
-        if js_t and len(js_t) == len(acc_t):
-            _, idx2 = paired_cycles(*[a[1].cycle for a in acc_t], *[x[1].cycle for x in js_t])
-            na = len(acc_t)
-            la = np.max(np.stack([a[0].t[i] for a, i in zip(acc_t, idx2[:na])]), axis=0)
-            lj = np.max(np.stack([x[0].t[i] for x, i in zip(js_t, idx2[na:])]), axis=0)
-            node["controller"] = la - lj
+    ct = CycleTimes(rd)  # as hil inspect pairs them
+    node = {f"servo{j} ({rd.joints[j]})": ct.servo(j) for j in present}
+    loop = ct.loop()
+    if ct.has_loop:
+        node["controller"] = ct.controller()
     return node, loop
 
 
 def fig_latency(rd: RunData):
     node, loop = latencies(rd)
     period_ms = rd.period * 1e3
-    lockstep = rd.log.meta.get("mode") == "lockstep"
+    lockstep = rd.lockstep
     allv = np.concatenate([v for v in node.values()] + [loop]) / 1e6
     hi = float(np.percentile(allv, 99.9)) if len(allv) else 1.0
     hi = max(hi * 1.08, period_ms * 1.1)
@@ -511,32 +434,13 @@ def bus_load_windows(rd: RunData) -> dict[str, dict]:
     """Load per bus and 10 ms window (%), per message family, windowed as hil inspect does:
     a frame belongs to the cycle of the last sample before it, so a lockstep run is loaded as
     if it ran at 1/T; traffic before the first and after the last cycle is left out."""
-    if not rd.log.buses:
+    if not rd.log.buses or not any(len(fr.t) for b in rd.log.buses.values() for fr in b.values()):
         raise _Skip("bus load: the log has no CAN frames")
-    period = rd.period
-    ts = rd.sample_t()
-    win_cycles = max(1, round(WINDOW_S / period))
-    win_s = win_cycles * period
-    t_all = [fr.t for b in rd.log.buses.values() for fr in b.values() if len(fr.t)]
-    t_min = min(int(t.min()) for t in t_all)
-    t_max = max(int(t.max()) for t in t_all)
-    if ts is not None and len(ts) > 1:
-        t_end = int(ts[-1] + np.median(np.diff(ts)))
-        n_win = int(np.ceil(len(ts) / win_cycles))
-        full = len(ts) // win_cycles  # windows covering win_cycles whole cycles
-
-        def window_of(t):
-            w = (np.searchsorted(ts, t, side="right") - 1) // win_cycles
-            return np.where(t > t_end, -1, w)
-        basis = "bench time (cycle × T)"
-    else:
-        win_s = WINDOW_S
-        n_win = int((t_max - t_min) / 1e9 / WINDOW_S) + 1
-        full = n_win - 1 if n_win > 1 else 1
-
-        def window_of(t):
-            return ((t - t_min) / 1e9 / WINDOW_S).astype(int)
-        basis = "wall-clock time (no sample frames to count cycles by)"
+    clock = rd.clock
+    win_s = clock.window_s
+    basis = "bench time (cycle × T)" if clock.cycles else "wall-clock time (no sample frames to count cycles by)"
+    bits = window_loads(rd, lambda _bus, _fid, fr, nominal, data_rate:
+                        frame_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate))
     out = {}
     for bus, by_id in sorted(rd.log.buses.items()):
         bc = rd.bus_cfg.get(bus, {})
@@ -544,20 +448,18 @@ def bus_load_windows(rd: RunData) -> dict[str, dict]:
         data_rate = bc.get("data_bitrate")
         db = rd.dbs.get(bus)
         fams: dict[str, np.ndarray] = {}
-        for fid, fr in by_id.items():
-            bits = frame_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate)
-            w = window_of(fr.t)
-            w = w[(w >= 0) & (w < n_win)]
+        for fid, acc in bits[bus].items():
             name = "frames (no DBC)"
             if db is not None:
                 try:
                     name = family(db.get_message_by_frame_id(fid).name)
                 except KeyError:
                     name = "unknown IDs"
-            acc = fams.setdefault(name, np.zeros(n_win))
-            np.add.at(acc, w, bits)
-        scale = 100.0 / (win_s * nominal)
-        fams = {k: v[:full] * scale for k, v in fams.items()}
+            fams[name] = fams[name] + acc if name in fams else acc.copy()
+        full = len(next(iter(bits[bus].values()))) if bits[bus] else 0
+        # as inspect's peak_load_pct: bits over the window's length in bench time
+        fams = {k: 100.0 * v / (clock.win_cycles * rd.period * nominal) if clock.cycles
+                else 100.0 * v / (WINDOW_S * nominal) for k, v in fams.items()}
         fams = dict(sorted(fams.items(), key=lambda kv: -kv[1].sum()))
         total = sum(fams.values()) if fams else np.zeros(full)
         out[bus] = {"families": fams, "total": total, "t": (np.arange(full) + 0.5) * win_s,

@@ -1,0 +1,66 @@
+"""The report of `hil inspect`: a composition of the named steps, each in its own module."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+from hil.analysis.busload import bus_load
+from hil.analysis.deviation import deviation_figures
+from hil.analysis.dob import dob_figures
+from hil.analysis.integrity import integrity
+from hil.analysis.timing import cycle_time_check, timing_figures
+from hil.analysis.view import LogView
+from hil.logfile import BUS_DBC, RUN_JSON_KEYS, Log, load
+from hil.logfile.model import channels_text
+
+
+def inspect_log(path: Path, progress: Callable[[int, int], None] | None = None) -> dict:
+    """The whole report. `progress(done, total)` is called while the file is read (bytes)."""
+    return report(load(path, progress))
+
+
+def report(log: Log) -> dict:
+    view = LogView(log)
+    warnings = read_warnings(view)
+    per_msg, totals = integrity(view)
+    ct_total = cycle_time_check(view, per_msg)
+    buses = bus_load(view, warnings)
+    timing = timing_figures(view)
+    deviation = deviation_figures(view, warnings)
+    dob = dob_figures(view)
+    out = {
+        "log": str(log.path),
+        "cycles": view.clock.cycles,
+        "duration_s": view.clock.duration,
+        "wall_s": view.clock.wall,
+        "run": {k: (json.loads(v) if k in RUN_JSON_KEYS else v) for k, v in log.meta.items()},
+        "buses": buses,
+        "timing": {**timing, "cycle_time_violations": ct_total},
+        "frames": {**totals, "kernel_dropped": sum(b["kernel_dropped"] for b in buses.values()),
+                   "unrecorded_at_stop": sum(b["unrecorded_at_stop"] for b in buses.values()),
+                   "per_message": per_msg},
+        "deviation": deviation,
+        "dob": dob,
+        "events": [{k: v for k, v in e.items() if k != "t"} for e in log.events],
+        "warnings": warnings,
+    }
+    damage = log.damage_report()
+    if damage is not None:  # only where there is damage: an intact log's report is unchanged
+        out["integrity"] = damage
+    return out
+
+
+def read_warnings(view: LogView) -> list[str]:
+    """What of the file could not be read, and which buses cannot be decoded."""
+    log = view.log
+    warnings = [log.truncated] if log.truncated else []
+    for d in log.damaged:
+        warnings.append(f"damaged chunk at byte {d.offset} ({d.reason}), log time "
+                        f"{(d.start_ns - log.t0_ns) / 1e9:.3f}..{(d.end_ns - log.t0_ns) / 1e9:.3f} s, channels "
+                        f"{channels_text(d.channels)}: its frames are not in the figures")
+    for bus in BUS_DBC:
+        if bus in view.why_no_db:
+            warnings.append(f"{view.why_no_db[bus]}: {bus} frames are counted but not decoded")
+    return warnings

@@ -1,0 +1,71 @@
+"""`hil inspect`'s text rendering of the report."""
+
+from __future__ import annotations
+
+
+def render_text(r: dict) -> str:
+    from io import StringIO
+
+    from rich.console import Console
+    from rich.table import Table
+
+    buf = StringIO()
+    con = Console(file=buf, width=110, force_terminal=False)
+    run = r["run"]
+    con.print(f"[bold]{r['log']}[/bold]")
+    con.print(f"scenario {run.get('scenario')}  mode {run.get('mode')}  dob {run.get('dob')}  seed {run.get('seed')}  "
+              f"cycles {r['cycles']}  duration {r['duration_s']:.3f} s (wall {r['wall_s']:.2f} s)")
+    t = Table(title="timing (ms)")
+    for c in ("figure", "p50/mean", "p99", "max"):
+        t.add_column(c)
+    p = r["timing"]["period_ms"]
+    t.add_row("period", f"{p['mean']:.4f}", f"{p['p99']:.4f}", f"{p['max']:.4f}")
+    ll = r["timing"]["loop_latency_ms"]
+    t.add_row("loop latency sample->AccRef", f"{ll['p50']:.4f}", f"{ll['p99']:.4f}", f"{ll['max']:.4f}")
+    for node, s in r["timing"]["node_latency_ms"].items():
+        t.add_row(f"{node} latency", f"{s['p50']:.4f}", f"{s['p99']:.4f}", f"{s['max']:.4f}")
+    con.print(t)
+    con.print(f"deadline misses {r['timing']['deadline_misses']}   jitter {r['timing']['jitter_ms']:.4f} ms   "
+              f"cycle-time violations {r['timing'].get('cycle_time_violations', 0)}")
+    bad = {k: v["cycle_time_violations"] for k, v in r["frames"].get("per_message", {}).items()
+           if v.get("cycle_time_violations")}
+    if bad:
+        con.print("  " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items(), key=lambda kv: -kv[1])[:8])
+                  + (" ..." if len(bad) > 8 else ""))
+    b = Table(title="buses (load: worst-case stuffing, as canbusload; exact: the frames' own stuff bits)")
+    for c in ("bus", "frames", "load %", "peak 10 ms %", "exact load %", "exact peak %", "kernel drops"):
+        b.add_column(c)
+    for name, s in r["buses"].items():
+        b.add_row(name, str(s["frames"]), f"{s['load_pct']:.1f}", f"{s['peak_load_pct']:.1f}",
+                  f"{s.get('load_exact_pct', 0.0):.1f}", f"{s.get('peak_load_exact_pct', 0.0):.1f}",
+                  str(s["kernel_dropped"]))
+    con.print(b)
+    f = r["frames"]
+    con.print(f"frames: lost {f['lost']}  duplicated {f['duplicated']}  out of order {f['out_of_order']}  "
+              f"corrupt {f['corrupt']}")
+    d = Table(title="joint deviation q_cmd - q (rad)")
+    for c in ("joint", "rms", "max", "final"):
+        d.add_column(c)
+    for name, s in r["deviation"]["joint"].items():
+        d.add_row(name, f"{s['rms']:.3e}", f"{s['max']:.3e}", f"{s['final']:.3e}")
+    con.print(d)
+    if "task" in r["deviation"]:
+        tk = r["deviation"]["task"]
+        con.print(f"task: pos rms {tk['pos_rms_m']:.3e} m  max {tk['pos_max_m']:.3e} m  "
+                  f"vel max {tk['vel_max_mps']:.4f} m/s  (peak command speed {tk['cmd_speed_max_mps']:.3f} m/s)")
+    for name, s in r["dob"].items():
+        line = f"dob {name}: tau_dis_hat - tau_dis rms {s['rms_error_nm']:.3f} Nm (tau_dis rms {s['tau_dis_rms_nm']:.2f} Nm)"
+        if "rms_error_vs_G_nm" in s:
+            line += f"; vs G(s) tau_dis rms {s['rms_error_vs_G_nm']:.3f} Nm"
+        if "lag_ms" in s:
+            line += f"; lag {s['lag_ms']:.2f} ms"
+            if "expected_lag_ms" in s:
+                line += f" (1/g {s['expected_lag_ms']:.2f} ms)"
+        con.print(line)
+    integ = r.get("integrity")
+    if integ:
+        con.print(f"[red]integrity:[/red] {len(integ['damaged_chunks'])} damaged chunk(s)"
+                  + ("; the log is cut short" if integ["truncated"] else "") + "; the figures cover the rest")
+    for w in r["warnings"]:
+        con.print(f"[yellow]warning:[/yellow] {w}")
+    return buf.getvalue()

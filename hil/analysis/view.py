@@ -1,0 +1,126 @@
+"""A loaded log as the figures read it: its DBCs (from the attachments), run metadata, and
+each message's frames and signals, without the frames that fail their E2E CRC. One view is
+shared by `hil inspect` and `hil plot`, so both see the same frames, paired the same way."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from hil.analysis.decode import Signals, decode_all, group_slot, slot_signals
+from hil.analysis.integrity import crc_ok
+from hil.analysis.pairing import CycleClock
+from hil.logfile import BUS_DBC, Frames, Log, is_lockstep, is_realtime
+
+
+class LogView:
+    def __init__(self, log: Log):
+        import cantools
+
+        self.log = log
+        self.dbs: dict = {}
+        self.why_no_db: dict[str, str] = {}  # bus -> why its DBC is not there
+        for bus, att in BUS_DBC.items():
+            raw = log.attachments.get(att)
+            if raw is None:
+                self.why_no_db[bus] = f"no {att} attachment"
+                continue
+            try:
+                self.dbs[bus] = cantools.database.load_string(raw.decode(), database_format="dbc")
+            except Exception as exc:  # noqa: BLE001 - a corrupt attachment degrades like a missing one
+                self.why_no_db[bus] = f"the {att} attachment does not parse ({exc.__class__.__name__})"
+        self._good: dict[int, np.ndarray] = {}
+        self._cache: dict[tuple[str, str], tuple[Frames, Signals] | None] = {}
+        self._clock: CycleClock | None = None
+
+    # run metadata
+    @property
+    def meta(self) -> dict[str, str]:
+        return self.log.meta
+
+    @property
+    def realtime(self) -> bool:
+        return is_realtime(self.log.meta)
+
+    @property
+    def lockstep(self) -> bool:
+        return is_lockstep(self.log.meta)
+
+    @property
+    def period(self) -> float:
+        return float(self.log.meta.get("period_s", "0.001"))
+
+    @property
+    def joints(self) -> list[str]:
+        return json.loads(self.log.meta.get("joints", "[]"))
+
+    @property
+    def bus_cfg(self) -> dict:
+        return json.loads(self.log.meta.get("buses", "{}"))
+
+    # frames
+    def message(self, bus: str, name: str):
+        db = self.dbs.get(bus)
+        try:
+            return db.get_message_by_name(name) if db is not None else None
+        except KeyError:
+            return None
+
+    def frames(self, bus: str, frame_id: int) -> Frames | None:
+        return self.log.buses.get(bus, {}).get(frame_id)
+
+    def crc_mask(self, m) -> np.ndarray:
+        """Which frames of control message `m` pass their E2E CRC (all, for a message without one)."""
+        if m.frame_id not in self._good:
+            fr = self.frames("control", m.frame_id)
+            crc = next((s for s in m.signals if s.name == "CRC"), None)
+            self._good[m.frame_id] = crc_ok(fr, m.frame_id, crc.start // 8) if crc is not None \
+                else np.ones(len(fr.t), bool)
+        return self._good[m.frame_id]
+
+    def decoded(self, bus: str, name: str) -> tuple[Frames, Signals] | None:
+        """`name`'s frames and signals; frames that fail their E2E CRC are left out, so a corrupt
+        frame never reaches timing, deviation, the DOB figures or a plot. Kept per message:
+        signals are decoded when first read, so only those the figures use are held. In realtime
+        logs the counters are unwrapped with the frame times (gaps beyond 8 bits)."""
+        if (bus, name) not in self._cache:
+            self._cache[bus, name] = self._good_frames(bus, name)
+        return self._cache[bus, name]
+
+    def _good_frames(self, bus: str, name: str) -> tuple[Frames, Signals] | None:
+        m = self.message(bus, name)
+        fr = self.frames(bus, m.frame_id) if m is not None else None
+        if fr is None or not len(fr.t):
+            return None
+        if bus == "control":
+            ok = self.crc_mask(m)
+            if not ok.all():
+                fr = Frames(fr.t[ok], fr.data[ok], fr.is_fd, fr.is_ext)
+            if not len(fr.t):
+                return None
+        return fr, decode_all(fr, m, int(m.cycle_time * 1e6) if self.realtime and m.cycle_time else None)
+
+    def grouped(self, base: str, j: int, first: str) -> tuple[Frames, Signals] | None:
+        """Joint j's signals of a grouped frame, slot suffixes removed (see `group_slot`)."""
+        where = group_slot(self.dbs.get("control"), base, j, first)
+        d = self.decoded("control", where[0]) if where else None
+        return (d[0], slot_signals(d[1], where[1])) if d else None
+
+    def sample_t(self) -> np.ndarray:
+        """The sample instant of every cycle (ns): the first axis's encoder estimates on the drive
+        bus (the emulator sends one per axis per cycle, as a drive does; this works without the
+        emulator). Empty without them."""
+        db = self.dbs.get("drive")
+        encs = sorted(m.frame_id for m in db.messages if m.name.endswith("Get_Encoder_Estimates")) if db else []
+        enc = self.frames("drive", encs[0]) if encs else None
+        return enc.t if enc is not None else np.array([], dtype=np.int64)
+
+    @property
+    def clock(self) -> CycleClock:
+        if self._clock is None:
+            t_all = [fr.t for b in self.log.buses.values() for fr in b.values()]
+            t_min = min((int(t.min()) for t in t_all if len(t)), default=0)
+            t_max = max((int(t.max()) for t in t_all if len(t)), default=0)
+            self._clock = CycleClock(self.sample_t(), self.period, t_min, t_max)
+        return self._clock

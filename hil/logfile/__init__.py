@@ -1,0 +1,28 @@
+"""The bench's MCAP log format in one place: the names of its topics, metadata and attachments
+(`names`), the columnar packed channel (`packed`, writer and reader side), what a read log
+holds (`model`) and the one loader (`reader.load`) that `hil inspect`, `plot`, `export` and the
+benchmarks read logs with."""
+
+from hil.logfile.model import DamagedChunk, Frames, Log
+from hil.logfile.names import (
+                               BUS_DBC,
+                               CONFIG_YAML,
+                               CONTROL_DBC,
+                               DRIVE_DBC,
+                               EVENTS_TOPIC,
+                               LOCKSTEP,
+                               REALTIME,
+                               ROBOT_URDF,
+                               RUN_JSON_KEYS,
+                               RUN_METADATA,
+                               STATS_METADATA,
+                               is_lockstep,
+                               is_realtime,
+)
+from hil.logfile.packed import PACKED_BATCH, PACKED_ENCODING, PACKED_LAYOUT, PackedBatch, frames_from_packed
+from hil.logfile.reader import check_file, frames_in_order, load
+
+__all__ = ["BUS_DBC", "CONFIG_YAML", "CONTROL_DBC", "DRIVE_DBC", "EVENTS_TOPIC", "LOCKSTEP", "PACKED_BATCH",
+           "PACKED_ENCODING", "PACKED_LAYOUT", "REALTIME", "ROBOT_URDF", "RUN_JSON_KEYS", "RUN_METADATA",
+           "STATS_METADATA", "DamagedChunk", "Frames", "Log", "PackedBatch", "check_file", "frames_from_packed",
+           "frames_in_order", "is_lockstep", "is_realtime", "load"]

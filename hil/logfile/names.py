@@ -1,0 +1,75 @@
+"""The names of the bench's MCAP layout (a public contract, DESIGN.md): topics, metadata,
+attachments and JSON schemas, and the run-mode tests. Writer and readers import them from
+here, so that a name is spelled once."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+# topics
+RAW_PREFIX = "/can/"  # /can/<bus>: one JSON message per raw frame
+DBC_PREFIX = "/dbc/"  # /dbc/<bus>/<Message>: decoded signals
+PACKED_PREFIX = "/hil/packed/"  # /hil/packed/<bus>: the same frames, columnar (see hil.logfile.packed)
+EVENTS_TOPIC = "/hil/events"
+
+# metadata records
+RUN_METADATA = "hil.run"  # versions, backends, mode, period, seed, config hash, cycles, ...
+STATS_METADATA = "hil.stats"  # written at the stop: per bus frame, corrupt and drop counts
+RUN_JSON_KEYS = ("versions", "buses", "limits", "joints")  # hil.run values that are JSON text
+
+# attachments
+CONTROL_DBC = "control.dbc"
+DRIVE_DBC = "drive.dbc"
+CONFIG_YAML = "config.yaml"
+ROBOT_URDF = "robot.urdf"
+BUS_DBC = {"control": CONTROL_DBC, "drive": DRIVE_DBC}  # the DBC attachment of each bus
+
+RAW_SCHEMA = {
+    "type": "object",
+    "title": "hil.CanFrame",
+    "properties": {
+        "id": {"type": "integer", "description": "arbitration id"},
+        "is_extended": {"type": "boolean"},
+        "is_fd": {"type": "boolean"},
+        "dlc": {"type": "integer", "description": "payload length in bytes"},
+        "data": {"type": "array", "items": {"type": "integer", "minimum": 0, "maximum": 255}},
+    },
+}
+EVENT_SCHEMA = {
+    "type": "object",
+    "title": "hil.Event",
+    "properties": {"event": {"type": "string"}, "node": {"type": "string"}, "cycle": {"type": "integer"},
+                   "message": {"type": "string"}},
+}
+
+
+def raw_topic(bus: str) -> str:
+    return RAW_PREFIX + bus
+
+
+def dbc_topic(bus: str, message: str) -> str:
+    return f"{DBC_PREFIX}{bus}/{message}"
+
+
+def packed_topic(bus: str) -> str:
+    return PACKED_PREFIX + bus
+
+
+def bus_of(topic: str) -> str:
+    """The bus of a /can/<bus> or /hil/packed/<bus> topic."""
+    return topic.rsplit("/", 1)[1]
+
+
+# run modes (hil.run `mode`): the one place that says what realtime and lockstep mean
+LOCKSTEP, REALTIME = "lockstep", "realtime"
+
+
+def is_realtime(meta: Mapping[str, str]) -> bool:
+    """The run followed the wall clock (its cycles are paced by it: frame times resolve long
+    counter gaps, and late AccRefs are deadline misses)."""
+    return meta.get("mode") == REALTIME
+
+
+def is_lockstep(meta: Mapping[str, str]) -> bool:
+    """The run went as fast as the CPUs allowed: wall-clock gaps mean nothing."""
+    return meta.get("mode") == LOCKSTEP

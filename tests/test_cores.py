@@ -1,0 +1,235 @@
+"""Tier 1: the sans-I/O node cores with a stepped clock. Frames in (built with the bench's
+codecs, as a peer would send them), frames and events out; no bus, no process."""
+
+from __future__ import annotations
+
+import pytest
+
+from firmware_sim.odrive import AxisState, ControlMode
+from hil import config
+from hil.controller.core import ControllerCore
+from hil.emulator.core import EmulatorCore
+from hil.errors import NodeFault
+from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
+from hil.runtime.spec import BenchSpec
+from hil.servo.core import ServoCore, Stage
+
+T = 1e-3
+
+
+def spec(lockstep: bool = True, **kw) -> BenchSpec:
+    cfg, _ = config.load("paper-fig15")
+    return BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=lockstep, **kw)
+
+
+def decoded(codec, frames):
+    """(message name, signals) of each frame, through the codec's checks."""
+    out = []
+    for _, m in frames:
+        lay, sig = codec.decode(m.arbitration_id, bytes(m.data))
+        out.append((lay.msg.name, sig))
+    return out
+
+
+def feed(core, bus, msg, now):
+    msg.timestamp = now
+    core.on_frame(bus, msg)
+    core.poll(now)
+
+
+# ---------------------------------------------------------------------------- servo
+def running_servo(sp: BenchSpec, j: int = 0) -> tuple[ServoCore, float]:
+    """A servo brought up against a hand-played drive: controller heartbeat, drive heartbeat
+    IDLE, then CLOSED_LOOP once the servo asked for it."""
+    s = ServoCore(sp, j)
+    cc, dc, node = sp.control, sp.drive, sp.cfg.joints[j].node_id
+    s.poll(0.0)
+    assert s.stage is Stage.WAIT_CONTROLLER and s.take() == []
+    feed(s, "control", cc.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN, 0, 0, 0, 1), 0.001)
+    feed(s, "drive", dc.heartbeat(node, 0, AxisState.IDLE), 0.002)
+    names = [n for n, _ in decoded(dc, s.take())]
+    assert names == [f"Axis{node}_{c}" for c in ("Clear_Errors", "Set_Controller_Mode", "Set_Input_Torque",
+                                                 "Set_Axis_State")]
+    feed(s, "drive", dc.heartbeat(node, 0, AxisState.CLOSED_LOOP_CONTROL), 0.003)
+    assert s.stage is Stage.RUN and ("axis_running", {"axis": node}) in s.events
+    return s, 0.003
+
+
+def encoder(sp, j, pos=0.0, vel=0.0):
+    return sp.drive.encoder_estimates(sp.cfg.joints[j].node_id, pos, vel)
+
+
+def test_servo_lockstep_waits_for_the_acc_ref_of_its_own_previous_cycle():
+    sp = spec()
+    s, t = running_servo(sp)
+    feed(s, "drive", encoder(sp, 0), t + T)  # cycle 0 needs no AccRef
+    out = decoded(sp.control, [f for f in s.take() if f[0] == "control"])
+    assert out[0][0] == "JointState_J0" and out[0][1]["Counter"] == 0
+    feed(s, "drive", encoder(sp, 0, 0.01), t + 2 * T)
+    assert s.take() == [] and s.k == 1  # waits: no AccRef(0) yet
+    feed(s, "control", sp.control.acc_ref(0, 5.0, counter=7), t + 2 * T)  # another cycle's: ignored
+    assert s.take() == [] and s.k == 1
+    feed(s, "control", sp.control.acc_ref(0, 5.0, counter=0), t + 2 * T)
+    js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+    assert js["Counter"] == 1 and js["AccRefStale"] == 0 and s.stale == 0
+
+
+def test_servo_lockstep_timeout_is_a_fault_naming_the_cycle():
+    sp = spec()
+    s, t = running_servo(sp)
+    feed(s, "drive", encoder(sp, 0), t + T)
+    feed(s, "drive", encoder(sp, 0), t + 2 * T)
+    assert s.next_wakeup() == pytest.approx(t + T + sp.cfg.runtime.lockstep_timeout_s)  # since its last step
+    with pytest.raises(NodeFault, match="no AccRef for cycle 0"):
+        s.poll(t + 2 * T + sp.cfg.runtime.lockstep_timeout_s + 1e-3)
+
+
+def test_servo_realtime_acts_on_the_freshest_sample_and_counts_the_skipped():
+    sp = spec(lockstep=False)
+    s, t = running_servo(sp)
+    for i in range(3):  # a stall: three samples queued at once
+        enc = encoder(sp, 0, 0.001 * i)
+        enc.timestamp = t + i * T
+        s.on_frame("drive", enc)
+    s.poll(t + 3 * T)
+    js = [sig for name, sig in decoded(sp.control, [f for f in s.take() if f[0] == "control"])
+          if name == "JointState_J0"]
+    assert [j["Counter"] for j in js] == [2] and s.late == 2 and s.k == 3
+
+
+def test_servo_realtime_holds_after_stale_cycles_without_acc_ref():
+    sp = spec(lockstep=False)
+    s, t = running_servo(sp)
+    holding = []
+    for k in range(sp.cfg.servo.stale_cycles + 3):
+        feed(s, "drive", encoder(sp, 0), t + (k + 1) * T)
+        js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+        holding.append(js["Holding"])
+    assert s.stale == sp.cfg.servo.stale_cycles + 2  # every cycle after the first lacked its AccRef
+    assert holding[-1] == 1 and holding[0] == 0
+
+
+def test_servo_counts_a_corrupt_acc_ref_and_never_applies_it():
+    sp = spec()
+    s, t = running_servo(sp)
+    feed(s, "drive", encoder(sp, 0), t + T)
+    s.take()
+    feed(s, "drive", encoder(sp, 0), t + 2 * T)
+    bad = sp.control.acc_ref(0, 1e3, counter=0)
+    bad.data[0] ^= 0xFF  # the CRC no longer matches
+    feed(s, "control", bad, t + 2 * T)
+    assert s.corrupt == 1 and s.take() == [] and s.k == 1
+
+
+def test_servo_shutdown_is_safe_to_call_twice_and_sends_torque_off_then_idle_once():
+    sp = spec()
+    s, _ = running_servo(sp)
+    s.take()
+    s.shutdown()
+    s.shutdown()
+    out = decoded(sp.drive, s.take())
+    assert [(n, sig.get("Input_Torque", sig.get("Axis_Requested_State"))) for n, sig in out] == [
+        ("Axis0_Set_Input_Torque", 0.0), ("Axis0_Set_Axis_State", AxisState.IDLE)]
+
+
+def test_a_dry_run_servo_never_arms_its_axis():
+    sp = spec(torque_enabled=False)
+    s = ServoCore(sp, 0)
+    s.poll(0.0)
+    feed(s, "control", sp.control.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN, 0, 0, 0, 1), 1e-3)
+    feed(s, "drive", sp.drive.heartbeat(0, 0, AxisState.IDLE), 2e-3)
+    assert s.stage is Stage.RUN and s.take() == []
+    feed(s, "drive", encoder(sp, 0), 3e-3)
+    s.shutdown()
+    names = [n for n, _ in decoded(sp.drive, [f for f in s.take() if f[0] == "drive"])]
+    assert names == ["Axis0_Set_Axis_State"]  # only the always-safe IDLE
+
+
+# ----------------------------------------------------------------------- controller
+def joint_state(sp, j, k):
+    return sp.control.joint_state(j, k, Q=0.0, Qd=0.0)
+
+
+def test_controller_heartbeats_until_the_first_joint_state():
+    sp = spec()
+    c = ControllerCore(sp)
+    for i in range(3):
+        c.poll(i * 0.01)
+    beats = decoded(sp.control, c.take())
+    assert [n for n, _ in beats] == ["NodeStatus_0"] * 3 and c.next_wakeup() == pytest.approx(0.03)
+
+
+def test_controller_lockstep_runs_cycle_k_when_every_joint_reported_k():
+    sp = spec()
+    c = ControllerCore(sp)
+    c.poll(0.0)
+    c.take()
+    feed(c, "control", joint_state(sp, 0, 0), 1e-3)
+    feed(c, "control", joint_state(sp, 1, 0), 1e-3)
+    assert c.take() == [] and c.k == -1
+    feed(c, "control", joint_state(sp, 2, 0), 1e-3)
+    acc = [(n, s["Counter"]) for n, s in decoded(sp.control, c.take()) if n.startswith("AccRef")]
+    assert acc == [("AccRef_J0", 0), ("AccRef_J1", 0), ("AccRef_J2", 0)] and c.k == 0
+
+
+def test_controller_realtime_runs_at_half_a_period_with_the_late_joint_stale():
+    sp = spec(lockstep=False)
+    c = ControllerCore(sp)
+    c.poll(0.0)
+    c.take()
+    feed(c, "control", joint_state(sp, 0, 0), 1e-3)
+    feed(c, "control", joint_state(sp, 1, 0), 1e-3)
+    assert c.take() == [] and c.next_wakeup() == pytest.approx(1e-3 + 0.5 * T)
+    c.poll(1e-3 + 0.5 * T)
+    acc = [n for n, _ in decoded(sp.control, c.take()) if n.startswith("AccRef")]
+    assert acc == ["AccRef_J0", "AccRef_J1"] and c.stale == 1  # joint 2 never heard from: none
+
+
+# ------------------------------------------------------------------------- emulator
+def arm(sp, emu, now):
+    dc = sp.drive
+    for j in sp.cfg.joints:
+        for m in (dc.set_controller_mode(j.node_id, ControlMode.TORQUE_CONTROL, 1),
+                  dc.set_axis_state(j.node_id, AxisState.CLOSED_LOOP_CONTROL)):
+            feed(emu, "drive", m, now)
+
+
+def test_emulator_lockstep_samples_once_every_armed_axis_answered():
+    sp = spec()
+    emu = EmulatorCore(sp)
+    emu.poll(0.0)
+    assert not emu.running
+    arm(sp, emu, 0.001)
+    names = [n for n, _ in decoded(sp.drive, emu.take())]
+    assert emu.running and names.count("Axis0_Get_Encoder_Estimates") == 1
+    for j in sp.cfg.joints[:-1]:
+        feed(emu, "drive", sp.drive.set_input_torque(j.node_id, 0.1), 0.002)
+    assert emu.k == 0
+    feed(emu, "drive", sp.drive.set_input_torque(sp.cfg.joints[-1].node_id, 0.1), 0.002)
+    out = [n for n, _ in decoded(sp.drive, [f for f in emu.take() if f[0] == "drive"])]
+    assert emu.k == 1 and out.count("Axis0_Get_Encoder_Estimates") == 1
+
+
+def test_emulator_latches_a_command_that_follows_the_periods_torque():
+    sp = spec()
+    emu = EmulatorCore(sp)
+    arm(sp, emu, 0.0)
+    emu.take()
+    node0 = sp.cfg.joints[0].node_id
+    feed(emu, "drive", sp.drive.set_input_torque(node0, 0.1), 1e-3)
+    feed(emu, "drive", sp.drive.set_axis_state(node0, AxisState.IDLE), 1e-3)  # before the others answered
+    assert emu.axes[0].torque_enabled  # latched for the next period
+    for j in sp.cfg.joints[1:]:
+        feed(emu, "drive", sp.drive.set_input_torque(j.node_id, 0.1), 1e-3)
+    assert emu.k == 1 and not emu.axes[0].torque_enabled
+    tick = dict(decoded(sp.control, [f for f in emu.take() if f[0] == "control"]))["SimTick"]
+    assert tick["Applied"] == 0b111  # period 0 ran with every axis that answered it
+
+
+def test_emulator_skip_integrates_missed_periods_and_says_which():
+    sp = spec(lockstep=False)
+    emu = EmulatorCore(sp)
+    emu.k = 5
+    emu.skip(9)
+    assert emu.k == 9 and emu.skipped == 4 and emu.events == [("skipped", {"cycle": 5, "count": 4})]
+    assert emu.take() == []  # no stale sample is sent

@@ -1,0 +1,66 @@
+"""The in-process engine against the processes engine: per arbitration ID, the same payloads
+in the same order, for the same scenario and seed. The proof that the bus adds nothing but
+delay. Read with the `mcap` library's own reader, not ours.
+
+Exempt, as wall-clock artefacts: the recorder's NodeStatus (the cycle it has written so far),
+and heartbeats outside the run (drive heartbeats tick on the wall clock while the axes are
+idle, the controller's while it waits for the servos)."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from hil.protocol.codec import NODE_CONTROLLER, NODE_RECORDER
+from tests.conftest import run_hil
+
+pytestmark = pytest.mark.multiprocess
+
+NODE_STATUS = 0x700  # dbc/control.dbc: NodeStatus of node n at 0x700 + n
+SIM_TICK = 0x1FFF0100
+HEARTBEAT_CMD = 0x01  # ODrive CANSimple: node_id << 5 | cmd
+
+
+def _is_heartbeat(topic: str, fid: int) -> bool:
+    if topic == "/can/drive":
+        return fid & 0x1F == HEARTBEAT_CMD
+    return NODE_STATUS <= fid < NODE_STATUS + 0x40
+
+
+def per_id(path: str) -> dict[tuple[str, int], list[bytes]]:
+    frames = defaultdict(list)
+    with open(path, "rb") as fh:
+        for _, ch, msg in make_reader(fh).iter_messages(topics=["/can/control", "/can/drive"], log_time_order=True):
+            d = json.loads(msg.data)
+            frames[(ch.topic, d["id"])].append((msg.log_time, bytes(d["data"])))
+    first = min(t for (topic, fid), f in frames.items() if topic == "/can/drive" and fid & 0x1F == 0x09
+                for t, _ in f)
+    last = frames[("/can/control", SIM_TICK)][-1][0]
+    out = {}
+    for (topic, fid), f in frames.items():
+        if topic == "/can/control" and fid in (NODE_STATUS + NODE_RECORDER, NODE_STATUS + NODE_CONTROLLER):
+            continue
+        if _is_heartbeat(topic, fid):
+            f = [(t, p) for t, p in f if first <= t <= last]
+        out[(topic, fid)] = [p for _, p in f]
+    return out
+
+
+def up(out: Path, *args: str) -> str:
+    r = run_hil("up", *args, "--lockstep", "--out", str(out), timeout=300)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("scenario", ["paper-fig15", "paper-fig16"])
+def test_inproc_and_processes_give_the_same_frames_per_id(tmp_path, scenario):
+    procs = per_id(up(tmp_path / "p", scenario, "--bus", "udp", "--seed", "7"))
+    inproc = per_id(up(tmp_path / "i", scenario, "--engine", "inproc", "--seed", "7"))
+    assert set(procs) == set(inproc)
+    for key in sorted(procs):
+        assert procs[key] == inproc[key], (key, len(procs[key]), len(inproc[key]))
+    assert len(procs[("/can/control", SIM_TICK)]) > 1000  # the run is really there
