@@ -11,8 +11,12 @@ Usage:
     res = run_in_vm("modprobe vcan && ip link add dev vcan0 type vcan")
     res.returncode, res.stdout, res.stderr
 
-Inside the script: $VMRUN_PYTHON is the host interpreter (also first on PATH
-as python3), cwd is the host cwd, stdin is /dev/null.
+Inside the script: $VMRUN_PYTHON is the caller's interpreter, `sys.executable` as
+the caller sees it (a venv's bin/python stays the venv's, so its site-packages come
+along), its directory is first on PATH (python3), cwd is the host cwd, stdin is
+/dev/null.  In a venv, $VIRTUAL_ENV is set, and the venv (plus any sys.path entry
+under a directory the guest mounts fresh, such as /tmp) is shared read-only, since
+those are not the host's inside the guest.  The caller's PYTHONPATH is passed on.
 No pytest dependency; `python tests/vm/vmrun.py` runs a self-check.
 """
 
@@ -36,6 +40,40 @@ def _kernel() -> str | None:
         return env if os.access(env, os.R_OK) else None
     kernels = sorted(k for k in glob.glob("/boot/vmlinuz-*") if os.access(k, os.R_OK))
     return kernels[-1] if kernels else None
+
+
+# Guest directories virtme-ng mounts as fresh tmpfs: host files under them are not visible.
+_GUEST_FRESH = ("/tmp", "/var/tmp", "/var/log", "/var/cache", "/run", "/dev/shm")
+
+
+def _interpreter() -> str:
+    """The caller's interpreter, NOT resolved: a venv's bin/python is a symlink to the base
+    interpreter, and only the unresolved path makes Python find the venv's pyvenv.cfg (and so
+    its site-packages)."""
+    return os.path.abspath(sys.executable) if sys.executable else os.path.realpath(sys.argv[0])
+
+
+def _under(path: str, top: str) -> bool:
+    return path == top or path.startswith(top.rstrip("/") + "/")
+
+
+def _shared_dirs(rw: list[str]) -> list[str]:
+    """Host dirs the guest must see for this interpreter's environment, beyond `rw` (shared
+    read-write anyway): the venv, if any (wherever it is: /tmp and /home are not the host's
+    in the guest, or are overlays), and sys.path / PYTHONPATH directories under a
+    fresh-tmpfs guest dir (e.g. an editable install's source under /tmp)."""
+    want = []
+    if sys.prefix != sys.base_prefix:
+        want.append(sys.prefix)
+    paths = list(sys.path) + os.environ.get("PYTHONPATH", "").split(os.pathsep)
+    for p in paths:
+        if p and os.path.isdir(p) and any(_under(os.path.abspath(p), t) for t in _GUEST_FRESH):
+            want.append(p)
+    out: list[str] = []
+    for p in sorted({os.path.abspath(p) for p in want}, key=len):
+        if not any(_under(p, d) for d in out + rw):
+            out.append(p)
+    return out
 
 
 def vm_available() -> tuple[bool, str]:
@@ -76,8 +114,9 @@ def run_in_vm(
     if not ok:
         raise RuntimeError("VM not available: " + why)
     cwd = os.path.realpath(cwd or os.getcwd())
-    py = os.path.realpath(sys.executable)
+    py = _interpreter()
     with tempfile.TemporaryDirectory(prefix="vmrun-") as tmp:
+        ro = _shared_dirs([cwd, tmp])
         user_sh, rc_file = os.path.join(tmp, "script.sh"), os.path.join(tmp, "rc")
         with open(user_sh, "w") as f:
             f.write(script)
@@ -86,16 +125,22 @@ def run_in_vm(
         wrapper = os.path.join(tmp, "wrapper.sh")
         with open(wrapper, "w") as f:
             q = shlex.quote
+            env = ""
+            if sys.prefix != sys.base_prefix:
+                env += f"export VIRTUAL_ENV={q(sys.prefix)}\n"
+            if os.environ.get("PYTHONPATH"):
+                env += f"export PYTHONPATH={q(os.environ['PYTHONPATH'])}\n"
             f.write(
                 f"export VMRUN_PYTHON={q(py)}\n"
                 f"export PATH={q(os.path.dirname(py))}:/usr/local/sbin:/usr/local/bin:"
                 "/usr/sbin:/usr/bin:/sbin:/bin\n"
+                + env +
                 f"cd {q(cwd)} || exit 254\n"
                 f"bash --noprofile --norc {q(user_sh)} </dev/null\n"
                 f"echo $? > {q(rc_file)}\n"
             )
         cmd = ["vng", "-r", _kernel(), *VNG_FLAGS,
-               f"--rwdir={cwd}", f"--rwdir={tmp}", "--cwd", cwd,
+               f"--rwdir={cwd}", f"--rwdir={tmp}", *(f"--rodir={d}" for d in ro), "--cwd", cwd,
                "--exec", f"bash --noprofile --norc {shlex.quote(wrapper)}"]
         # Pipes, not files: QEMU opens /proc/self/fd/1 twice with O_TRUNC,
         # which clobbers output when stdout is a regular file.
@@ -137,8 +182,12 @@ c candump_cansend_fd $?
 python3 - <<'EOF'
 import sys, can
 import os
-assert os.path.realpath(sys.executable) == os.environ["VMRUN_PYTHON"], sys.executable
-print("python:", sys.executable, "python-can", can.__version__)
+want = os.environ["VMRUN_PYTHON"]  # the caller's interpreter, unresolved (python3 is its sibling)
+assert os.path.dirname(sys.executable) == os.path.dirname(want), (sys.executable, want)
+assert os.path.realpath(sys.executable) == os.path.realpath(want), (sys.executable, want)
+print("python:", sys.executable, "prefix", sys.prefix, "python-can", can.__version__, can.__file__)
+assert sys.prefix == os.environ["VMRUN_PROBE_PREFIX"], (sys.prefix, os.environ["VMRUN_PROBE_PREFIX"])
+assert can.__file__.startswith(sys.prefix + "/") or sys.prefix == sys.base_prefix, can.__file__
 rx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
 tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
 msg = can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, is_fd=True,
@@ -170,7 +219,8 @@ if __name__ == "__main__":
     probe = os.path.join(os.getcwd(), f".vmrun-probe-{os.getpid()}")
     t0 = time.monotonic()
     try:
-        res = run_in_vm(f"export VMRUN_PROBE='{probe}'\n" + _SELFCHECK, timeout=600)
+        res = run_in_vm(f"export VMRUN_PROBE='{probe}' VMRUN_PROBE_PREFIX='{sys.prefix}'\n" + _SELFCHECK,
+                        timeout=600)
         dt = time.monotonic() - t0
         print(res.stdout, end="")
         checks = [l.split()[1:] for l in res.stdout.splitlines() if l.startswith("CHECK ")]
