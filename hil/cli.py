@@ -25,6 +25,17 @@ LockOpt = Annotated[bool, typer.Option("--lockstep", help="deterministic, as fas
 DurOpt = Annotated[Optional[float], typer.Option("--duration", help="run length in seconds (default: the scenario's)")]
 SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="seed of every random disturbance")]
 DobOpt = Annotated[bool, typer.Option("--no-dob", help="set tau_dis_hat to 0, for comparison runs")]
+DataIdOpt = Annotated[Optional[str], typer.Option(
+    "--data-id", help="the run's 16-bit E2E data ID (0x1A2B), CRC'd with every control frame, never sent")]
+
+
+def _data_id(text: str | None) -> int | None:
+    from hil.protocol.codec import parse_data_id
+
+    try:
+        return None if text is None else parse_data_id(text)
+    except ValueError as exc:
+        raise HilError(str(exc)) from None
 
 
 def _fail(err: BaseException, code: int = 2) -> None:
@@ -85,7 +96,8 @@ def up(
     no_dob: DobOpt = False,
     seed: SeedOpt = None,
     no_emulator: Annotated[bool, typer.Option(
-        "--no-emulator", help="drive real drives (or a separately started `hil node emulator`)")] = False,
+        "--no-emulator", help="drive real drives (or a separately started `hil node emulator`: give it and "
+                              "this run the same --data-id)")] = False,
     enable_torque: Annotated[bool, typer.Option(
         "--enable-torque", help="with --no-emulator: arm the drives and send torque (opt-in)")] = False,
     rt: Annotated[bool, typer.Option("--rt", help="ask for SCHED_FIFO and locked memory, and say "
@@ -96,6 +108,9 @@ def up(
     engine: Annotated[str, typer.Option("--engine", help="processes: one OS process a node on real buses; "
                                         "inproc: every node core in one process, lockstep, for fast "
                                         "campaigns")] = "processes",
+    data_id: Annotated[Optional[str], typer.Option(
+        "--data-id", help="pin the run's 16-bit E2E data ID (default: a random one per run), e.g. to "
+                          "reproduce a lockstep run's frames byte for byte")] = None,
 ) -> None:
     """Start the whole bench, show live status, stop cleanly at the end or on Ctrl-C."""
     from hil.runtime.spec import BenchSpec
@@ -111,8 +126,11 @@ def up(
         cfg = _load(scenario, duration, seed)
         check_robot(cfg)
         torque = enable_torque or not no_emulator
+        from hil.protocol.codec import new_data_id
+
+        did = _data_id(data_id)  # one per run: another bench's control frames fail our E2E check
         spec = BenchSpec.build(cfg, _bus_specs(bus), lockstep=lockstep, dob=not no_dob, torque_enabled=torque,
-                               rt=rt)
+                               rt=rt, data_id=new_data_id() if did is None else did)
         if not torque:
             typer.echo("hil: torque disabled: the drives stay idle (a dry run); pass --enable-torque to "
                        "arm them", err=True)
@@ -120,13 +138,15 @@ def up(
             if rb.notice:
                 typer.echo(f"hil: {rb.notice}", err=True)
         if engine == "processes":
-            spec.probe()
+            # a bus in use is refused; real drives (--no-emulator) are expected to talk on theirs
+            spec.probe(emulator=not no_emulator)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         path = out / f"{cfg.name}-{stamp}{'-nodob' if no_dob else ''}.mcap"
         where = ("in-process engine" if engine == "inproc" else
                  ", ".join(rb.describe() for rb in spec.buses.values()))
         typer.echo(f"hil: {cfg.name}: {cfg.cycles} cycles of {cfg.period_s * 1e3:g} ms, "
-                   f"{'lockstep' if lockstep else 'realtime'}, {where}", err=True)
+                   f"{'lockstep' if lockstep else 'realtime'}, {where}, data ID 0x{spec.data_id:04X}",
+                   err=True)
         tty = sys.stderr.isatty()
 
         def show(s: dict) -> None:
@@ -196,9 +216,13 @@ def node(
     no_torque: Annotated[bool, typer.Option("--no-torque", help="servo: send zero torque")] = False,
     seed: SeedOpt = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="recorder: MCAP file")] = None,
-    free_run: Annotated[bool, typer.Option("--free-run", help="emulator: stream like real drives even "
-                                           "when no servo arms the axes")] = False,
+    free_run: Annotated[bool, typer.Option("--free-run", help="emulator: stream like real drives from "
+                                           "power-on, armed or not")] = False,
+    serve_after: Annotated[bool, typer.Option("--serve-after", hidden=True,
+                                              help="emulator: after the last cycle, serve the drives until "
+                                              "stopped (hil up)")] = False,
     rt: Annotated[bool, typer.Option("--rt", help="SCHED_FIFO, locked memory where permitted")] = False,
+    data_id: DataIdOpt = None,
 ) -> None:
     """Run one bench process alone (the building block of `hil up`)."""
     from hil.runtime.spec import BenchSpec
@@ -206,7 +230,7 @@ def node(
     try:
         cfg = _load(scenario, duration, seed)
         spec = BenchSpec.build(cfg, _bus_specs(bus), lockstep=lockstep, dob=not no_dob,
-                               torque_enabled=not no_torque)
+                               torque_enabled=not no_torque, data_id=_data_id(data_id))
         if role == "recorder":
             from hil.recorder.node import RecorderNode, _stdin_or_none
 
@@ -215,7 +239,8 @@ def node(
         elif role == "emulator":
             from hil.emulator.node import EmulatorNode
 
-            n = EmulatorNode(spec, free_run=free_run)
+            n = EmulatorNode(spec, free_run=free_run, serve_after=serve_after, forever=duration is None and not
+                             serve_after)
         elif role == "servo":
             from hil.servo.node import ServoNode
 

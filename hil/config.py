@@ -119,14 +119,26 @@ class Contact(_Strict):
     t_off: Pos = 1e9
 
 
+class DriveConfig(_Strict):
+    """The emulated ODrive axes (ODrive's axis/controller/motor config). The rest of the
+    drive's settings are ODrive 0.6's defaults (`hil.emulator.axis.AxisConfig`); each joint's
+    torque limit is its plant's (`plant.torque_limit_motor`)."""
+
+    enable_watchdog: bool = True  # axis.config.enable_watchdog (ODrive: off; on in every scenario here)
+    watchdog_timeout_s: Pos = 0.1  # axis.config.watchdog_timeout
+    vel_limit: Pos = 100.0  # turn/s, motor side; ODrive's default 2 would cap a geared joint's torque
+    torque_constant: Pos = 0.04  # N m/A, motor side: Iq in Get_Iq
+    vbus_voltage: Pos = 24.0  # V: Get_Bus_Voltage_Current
+
+
 class EmulatorConfig(_Strict):
     substeps: int = Field(4, ge=1, le=100)  # integration and encoder-PLL substeps per period
     gravity: Vec3 = [0.0, 0.0, -9.81]
     payload: Payload = Payload()
     contact: Contact | None = None
     pll_bandwidth: Pos = 2000.0  # rad/s: drive-side encoder PLL (ODrive encoder.config.bandwidth)
-    heartbeat_period_s: Pos = 0.01  # ODrive heartbeat rate
-    start_timeout_s: Pos = 5.0  # realtime: stream encoder estimates after this even if unarmed
+    heartbeat_period_s: Pos = 0.01  # ODrive heartbeat_rate_ms; encoder estimates go every period_s
+    drive: DriveConfig = DriveConfig()
 
 
 class ServoConfig(_Strict):
@@ -135,6 +147,7 @@ class ServoConfig(_Strict):
     hold_K2: Pos = 900.0
     bringup_timeout_s: Pos = 2.0
     encoder_timeout_s: Pos = 1.0  # realtime: no encoder estimate this long is a fault (axis set idle)
+    stop_hold_s: Pos = 0.05  # a controlled stop (category 1): hold on the DOB loop this long, then IDLE
 
 
 class BusConfig(_Strict):

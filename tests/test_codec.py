@@ -149,3 +149,65 @@ def test_compiled_layouts_agree_with_cantools(cc, dc):
 def test_out_of_range_values_saturate_instead_of_wrapping(cc):
     lay, sig = cc.decode(*(lambda m: (m.arbitration_id, bytes(m.data)))(cc.acc_ref(0, 1e9, 1)))
     assert sig["AccRef"] == pytest.approx(214748.3647)
+
+
+# ----------------------------------------------------------------- the run's E2E data ID
+def test_data_id_is_crcd_ahead_of_the_frame_id_and_not_sent():
+    a = ControlCodec(resolve_control_db(3), data_id=0x1A2B)
+    m = a.acc_ref(1, 12.3456, counter=7)
+    payload = struct.pack("<i", 123456) + bytes([0, 0, 7])
+    crc = Crc8SaeJ1850.calc(bytes([0x2B, 0x1A]) + (0x101).to_bytes(4, "little") + payload)
+    assert bytes(m.data) == payload + bytes([crc])  # the same length: the data ID is not in the frame
+
+
+def test_a_frame_of_another_data_id_fails_the_check():
+    a = ControlCodec(resolve_control_db(3), data_id=0x1A2B)
+    b = ControlCodec(resolve_control_db(3), data_id=0x1A2C)
+    old = ControlCodec(resolve_control_db(3))  # no data ID: the CRC of logs and nodes from before
+    frames = [a.acc_ref(0, 1.0, counter=3), a.joint_state(2, counter=4, Q=0.5),
+              a.node_status(0, 1, 2, 5, 0, 0, 5), *a.grouped("MonitorJoint", 6, QCmd=[0.1, 0.2, 0.3])]
+    for m in frames:
+        a.decode(m.arbitration_id, bytes(m.data))  # its own run passes
+        for other in (b, old):
+            with pytest.raises(CrcError):
+                other.check(m.arbitration_id, bytes(m.data))
+    m = old.acc_ref(0, 1.0, counter=3)
+    with pytest.raises(CrcError):
+        a.check(m.arbitration_id, bytes(m.data))
+
+
+def test_no_data_id_is_the_pre_data_id_crc(cc):
+    m = cc.acc_ref(1, 12.3456, counter=7)
+    payload = bytes(m.data[:-1])
+    assert m.data[-1] == Crc8SaeJ1850.calc((0x101).to_bytes(4, "little") + payload)
+
+
+def test_data_id_range_and_parsing():
+    from hil.protocol.codec import new_data_id, parse_data_id
+
+    assert parse_data_id("0x1A2B") == parse_data_id("6699") == 0x1A2B
+    for bad in ("0x10000", "-1", "x"):
+        with pytest.raises(ValueError):
+            parse_data_id(bad)
+    with pytest.raises(ValueError):
+        ControlCodec(resolve_control_db(1), data_id=1 << 16)
+    assert all(0 <= new_data_id() <= 0xFFFF for _ in range(100))
+
+
+@pytest.mark.parametrize("data_id", [None, 0x0000, 0xBEEF])
+def test_vectorized_log_crc_check_matches_the_codec_for_every_data_id(data_id):
+    """`hil inspect`'s CRC check (numpy, two bytes a step) against the codec's, with the data ID."""
+    import numpy as np
+
+    from hil.analysis import crc_ok
+    from hil.logfile import Frames
+
+    a = ControlCodec(resolve_control_db(3), data_id=data_id)
+    b = ControlCodec(resolve_control_db(3), data_id=0x1234)
+    rows = [a.joint_state(1, counter=k, Q=0.01 * k) for k in range(20)] + \
+           [b.joint_state(1, counter=k, Q=0.01 * k) for k in range(5)]
+    data = np.frombuffer(b"".join(bytes(m.data) for m in rows), np.uint8).reshape(len(rows), -1)
+    fr = Frames(np.arange(len(rows), dtype=np.int64), data, True, False)
+    crc_byte = a.lookup(0x121).crc_byte
+    ok = crc_ok(fr, 0x121, crc_byte, data_id)
+    assert ok[:20].all() and not ok[20:].any()

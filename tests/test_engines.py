@@ -51,7 +51,8 @@ def per_id(path: str) -> dict[tuple[str, int], list[bytes]]:
 
 
 def up(out: Path, *args: str) -> str:
-    r = run_hil("up", *args, "--lockstep", "--out", str(out), timeout=300)
+    # one data ID for both: it is CRC'd into every control frame (a run's own, to reject others')
+    r = run_hil("up", *args, "--lockstep", "--data-id", "0x1A2B", "--out", str(out), timeout=300)
     assert r.returncode == 0, r.stderr
     return r.stdout.strip().splitlines()[-1]
 

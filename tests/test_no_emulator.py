@@ -58,7 +58,7 @@ def test_armed_run_against_external_drives_is_clean(runs):
     # one torque per axis and servo step; in realtime a servo acts only on the freshest
     # sample, so on a loaded machine it steps on fewer than the 1000 samples
     assert len(torque) >= 3 * 300
-    assert sum(1 for d in torque if d != bytes(4)) >= 3 * 300
+    assert sum(1 for d in torque if any(d[:4])) >= 3 * 300  # Input_Torque, the first 4 bytes, not 0
     assert any(fid & 0x1F == 0x07 for fid in frames)  # Set_Axis_State: bring-up and idle at stop
 
 

@@ -110,3 +110,57 @@ for x in (a, b, c):
     # one kernel timestamp per datagram (taken before it is cloned to each socket)
     assert all(abs(x[0] - y[0]) < 1e3 for x, y in zip(bulk, slow))
     assert got["left"] == 0
+
+
+def test_udp_spec_takes_group_and_port():
+    from hil.config import BusConfig
+    from hil.errors import BusError
+    from hil.transport.bus import UDP_GROUP, resolve, spec_of
+
+    cfg = BusConfig(channel="vcan0", udp_port=43120, data_bitrate=5_000_000)
+    rb = resolve("control", cfg, "udp:239.74.163.60:45010")
+    assert (rb.channel, rb.port, spec_of(rb)) == ("239.74.163.60", 45010, "udp:239.74.163.60:45010")
+    assert (resolve("control", cfg, "udp:239.74.163.60").port, resolve("control", cfg, "udp").port) == (43120, 43120)
+    assert resolve("control", cfg, "udp::45011").channel == UDP_GROUP["control"]
+    assert resolve("control", cfg, spec_of(rb)) == rb  # what `hil up` hands its nodes selects the same bus
+    for bad in ("udp:239.74.163.60:80", "udp:239.74.163.60:x"):
+        with pytest.raises(BusError, match="udp:GROUP:PORT"):
+            resolve("control", cfg, bad)
+
+
+def test_a_bus_in_use_is_heard_and_a_claimed_bus_refused():
+    """`listen` hears another talker (but not an allowed id); `claim` refuses a second claimer of
+    the same group:port, in another process, and frees the bus when its holder exits."""
+    out = _run_in_netns("""
+import can, subprocess, sys
+from hil.config import BusConfig
+from hil.errors import BusError
+from hil.transport import bus as hb
+rb = hb.resolve("control", BusConfig(channel="vcan0", udp_port=45020, data_bitrate=5_000_000), "udp:239.74.163.61")
+b = hb.open_bus(rb)
+print(hb.listen({"control": b}, 0.2) == {})
+talker = hb.open_bus(rb)
+talker.send(can.Message(arbitration_id=0x700, data=bytes(12), is_fd=True))
+talker.send(can.Message(arbitration_id=0x720, data=bytes(12), is_fd=True))
+heard = hb.listen({"control": b}, 0.2)
+print(hex(heard["control"].arbitration_id))
+talker.send(can.Message(arbitration_id=0x720, data=bytes(12), is_fd=True))
+print(hb.listen({"control": b}, 0.2, allow={"control": {0x720}}) == {})
+print(hb.heard_message(rb, heard["control"]))
+hb.claim(rb)
+hb.claim(rb)  # again in the same process: it is ours
+code = ("from hil.config import BusConfig; from hil.transport import bus as hb; "
+        "rb = hb.resolve('control', BusConfig(channel='vcan0', udp_port=45020, data_bitrate=5_000_000), "
+        "'udp:239.74.163.61'); hb.claim(rb)")
+r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+print(r.returncode != 0, r.stderr.strip().splitlines()[-1])
+hb.release(rb)
+print(subprocess.run([sys.executable, "-c", code]).returncode)
+""").splitlines()
+    assert out[:3] == ["True", "0x700", "True"]
+    assert out[3] == ("control bus udp:239.74.163.61:45020 is in use (heard frame 0x700 within 0.3 s before "
+                      "starting); stop that bench or choose another group:port, e.g. "
+                      "--bus control=udp:239.74.163.61:45022")
+    assert out[4].startswith("True ") and "control bus udp:239.74.163.61:45020 is in use (another `hil up` on this " \
+        "host holds it)" in out[4]
+    assert out[5] == "0"

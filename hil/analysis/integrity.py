@@ -8,7 +8,7 @@ import numpy as np
 from hil.analysis.decode import _field
 from hil.analysis.pairing import _increasing, unwrap
 from hil.logfile import Frames
-from hil.protocol.codec import crc8_j1850
+from hil.protocol.codec import crc8_j1850, data_id_bytes
 
 
 def _crc8_table() -> np.ndarray:
@@ -27,10 +27,11 @@ _CRC_T2 = _CRC_T[_CRC_T[np.arange(65536) & 0xFF] ^ (np.arange(65536) >> 8)].asty
 _CRC_ROWS = 65536  # rows a block: the state and index arrays stay in cache over the columns
 
 
-def crc_ok(frames: Frames, frame_id: int, crc_byte: int) -> np.ndarray:
-    """The E2E CRC of every frame of one id, checked two columns a step (vectorized)."""
+def crc_ok(frames: Frames, frame_id: int, crc_byte: int, data_id: int | None = None) -> np.ndarray:
+    """The E2E CRC of every frame of one id, checked two columns a step (vectorized). `data_id`:
+    the run's E2E data ID (CRC'd ahead of the frame id, never sent); None for a log without one."""
     s0 = 0xFF
-    for b in frame_id.to_bytes(4, "little"):  # the same for every frame
+    for b in data_id_bytes(data_id) + frame_id.to_bytes(4, "little"):  # the same for every frame
         s0 = int(_CRC_T[s0 ^ b])
     out = np.empty(len(frames.data), bool)
     for r in range(0, len(frames.data), _CRC_ROWS):

@@ -9,6 +9,7 @@ from pathlib import Path
 from hil.analysis.busload import bus_load
 from hil.analysis.deviation import deviation_figures
 from hil.analysis.dob import dob_figures
+from hil.analysis.faults import fault_figures
 from hil.analysis.integrity import integrity
 from hil.analysis.timing import cycle_time_check, timing_figures
 from hil.analysis.view import LogView
@@ -46,6 +47,9 @@ def report(log: Log) -> dict:
         "events": [{k: v for k, v in e.items() if k != "t"} for e in log.events],
         "warnings": warnings,
     }
+    faults = fault_figures(view)
+    if faults is not None:  # a run stopped on a fault
+        out["faults"] = faults
     damage = log.damage_report()
     if damage is not None:  # only where there is damage: an intact log's report is unchanged
         out["integrity"] = damage

@@ -5,13 +5,14 @@ shared by `hil inspect` and `hil plot`, so both see the same frames, paired the 
 from __future__ import annotations
 
 import json
+from functools import cached_property
 
 import numpy as np
 
 from hil.analysis.decode import Signals, decode_all, group_slot, slot_signals
 from hil.analysis.integrity import crc_ok
 from hil.analysis.pairing import CycleClock
-from hil.logfile import BUS_DBC, Frames, Log, is_lockstep, is_realtime
+from hil.logfile import BUS_DBC, Frames, Log, data_id_of, is_lockstep, is_realtime
 
 
 class LogView:
@@ -38,6 +39,11 @@ class LogView:
     @property
     def meta(self) -> dict[str, str]:
         return self.log.meta
+
+    @cached_property
+    def data_id(self) -> int | None:
+        """The run's E2E data ID (every control CRC covers it); None for logs without one."""
+        return data_id_of(self.log.meta)
 
     @property
     def realtime(self) -> bool:
@@ -75,8 +81,8 @@ class LogView:
         if m.frame_id not in self._good:
             fr = self.frames("control", m.frame_id)
             crc = next((s for s in m.signals if s.name == "CRC"), None)
-            self._good[m.frame_id] = crc_ok(fr, m.frame_id, crc.start // 8) if crc is not None \
-                else np.ones(len(fr.t), bool)
+            self._good[m.frame_id] = (crc_ok(fr, m.frame_id, crc.start // 8, self.data_id) if crc is not None
+                                      else np.ones(len(fr.t), bool))
         return self._good[m.frame_id]
 
     def decoded(self, bus: str, name: str) -> tuple[Frames, Signals] | None:

@@ -7,7 +7,7 @@ from hil.controller.core import ControllerCore
 from hil.runtime.lifecycle import Node, drain, is_fresh
 from hil.runtime.spec import BenchSpec
 
-POLL_S = 0.05
+POLL_S = 0.01  # a stop signal is seen within this
 
 
 class ControllerNode(Node):

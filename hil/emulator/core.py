@@ -3,8 +3,9 @@ ground truth on the control bus (sim-only IDs). It owns the bench's cycle.
 
 - Bring-up: heartbeats every `emulator.heartbeat_period_s`, commands served, brakes on
   until every axis is in closed-loop torque control (with `free_run`, standing in for real
-  drives in realtime, it streams after `emulator.start_timeout_s` anyway, unarmed joints
-  held by their brakes).
+  drives in realtime, it streams from power-on, unarmed joints held by their brakes).
+- The axes are ODrive 0.6 axes (`hil.emulator.axis`): torque, velocity and position
+  control, the watchdog, RTR requests answered at once from the emulated state.
 - Cycle k: `sample(k)` sends every axis's encoder estimate (and heartbeats every
   `heartbeat_period_s`); the ground truth of period k-1 follows, off the critical path
   (`send_truth`); the torques of cycle k are collected; `step_plant` applies them over the
@@ -23,14 +24,13 @@ import can
 import numpy as np
 
 from hil import config as config_mod
-from hil.emulator.axis import Axis
+from hil.emulator.axis import Axis, AxisConfig
 from hil.emulator.plant import Plant, Sample
 from hil.errors import NodeFault
 from hil.kinematics import load_model
-from hil.protocol.codec import NODE_RECORDER
+from hil.protocol.codec import DRIVE_TX, NODE_RECORDER
 from hil.runtime.spec import BenchSpec
 
-DRIVE_COMMANDS = ("Set_Axis_State", "Set_Controller_Mode", "Set_Input_Torque", "Estop", "Clear_Errors")
 FLOW_EVERY = 50  # lockstep: cycles between flow-control checkpoints
 
 
@@ -46,11 +46,18 @@ class EmulatorCore:
         tr = cfg.trajectory
         q0 = np.asarray(tr.points[0] if tr.kind == "joint_ptp" else tr.start_q, dtype=float)
         self.plant = Plant(cfg, model, q0)
-        self.axes = [Axis(j.node_id) for j in cfg.joints]
+        dr = cfg.emulator.drive
+        self.axes = [Axis(j.node_id, AxisConfig(
+            control_period_s=cfg.period_s, vel_limit=dr.vel_limit, torque_constant=dr.torque_constant,
+            torque_lim=lim, current_lim=lim / dr.torque_constant, enable_watchdog=dr.enable_watchdog,
+            watchdog_timeout=dr.watchdog_timeout_s, vbus_voltage=dr.vbus_voltage,
+            heartbeat_rate_ms=round(1e3 * cfg.emulator.heartbeat_period_s), encoder_rate_ms=round(1e3 * cfg.period_s)))
+            for j, lim in zip(cfg.joints, self.plant.tau_lim_motor.tolist())]
         self.by_node = {a.node_id: a for a in self.axes}
         self.rec_id = self.cc.message(f"NodeStatus_{NODE_RECORDER}").frame_id
+        # every message of its axes: commands, and RTR requests on the IDs of what it sends
         self.subscriptions = {
-            "drive": [dc.message(f"Axis{j.node_id}_{c}").frame_id for j in cfg.joints for c in DRIVE_COMMANDS],
+            "drive": [m.frame_id for m in dc.db.messages if dc.lookup(m.frame_id).index in self.by_node],
             "control": [self.rec_id]}
         self.lockstep = spec.lockstep
         self.n = cfg.cycles
@@ -90,22 +97,28 @@ class EmulatorCore:
                 self.recorder_cycle = int(sig["Cycle"])
             return
         lay = self.dc.lookup(msg.arbitration_id)
-        if lay is None or lay.base not in DRIVE_COMMANDS:
+        axis = self.by_node.get(lay.index) if lay is not None else None
+        if axis is None:
             return
-        axis = self.by_node[lay.index]
+        req = self.dc.request_of(msg.arbitration_id, msg.data, msg.is_remote_frame)
+        if req is not None:  # an RTR: answered at once, from the emulated state
+            self.frames.append(("drive", self.dc.answer(axis.node_id, req.base, axis.request(req.base))))
+            return
+        if lay.base in DRIVE_TX:
+            return  # another drive's frame on our ID (a misconfigured bus): not a command
         if self.lockstep and self.sampled and axis.torque_seen:
             self.latched.append(msg)  # this period's setpoint is latched
             return
-        self._apply(msg, lay, axis)
-
-    def _apply(self, msg: can.Message, lay, axis: Axis) -> None:
         try:
             _, sig = self.dc.decode(msg.arbitration_id, msg.data)
         except Exception:
             return  # a malformed command is ignored, as a drive would
         if axis.handle(lay.base, sig):
-            self._heartbeat(axis)
-            self.events.append(("axis_state", {"axis": axis.node_id, "state": axis.state, "error": axis.error}))
+            self._axis_changed(axis)
+
+    def _axis_changed(self, axis: Axis) -> None:
+        self._heartbeat(axis)
+        self.events.append(("axis_state", {"axis": axis.node_id, "state": int(axis.state), "error": axis.error}))
 
     def _heartbeat(self, axis: Axis) -> None:
         self.frames.append(("drive", self.dc.heartbeat(axis.node_id, axis.error, axis.state)))
@@ -143,9 +156,15 @@ class EmulatorCore:
     def torques_in(self) -> bool:
         return all(a.torque_seen for a in self.axes if a.torque_enabled)
 
-    def step_plant(self) -> None:
-        """Period k with the axes' setpoints; then on to k+1."""
+    def step_plant(self, now: float | None = None) -> None:
+        """Period k with the axes' setpoints; then on to k+1. The drives' watchdogs run on
+        `now` (realtime) or, in lockstep, on the plant's own time, so that a lockstep run's
+        frames never depend on how fast the machine is."""
         self.truth = (self.k, self._sample, self._integrate())
+        t = self.k * self.cfg.period_s if now is None else now
+        for a in self.axes:
+            if a.tick(t):
+                self._axis_changed(a)
         self.sampled = False
         self.k += 1
         if self.k < self.n:  # after the last period, only once its truth is out (`finish`)
@@ -157,9 +176,15 @@ class EmulatorCore:
             self.on_frame("drive", msg)
 
     def _integrate(self) -> int:
-        enabled = [a.torque_enabled for a in self.axes]
-        self.plant.step(np.array([a.input_torque for a in self.axes]), np.array(enabled))
-        return sum(1 << j for j, on in enumerate(enabled) if on) & 0xFF
+        """One period: each armed drive's controller (torque, velocity or position control) on
+        its encoder estimate; the joints of the others held by their brakes."""
+        armed = [a.armed for a in self.axes]
+        pos, vel = self.plant.pll_pos.tolist(), self.plant.pll_vel.tolist()
+        tau = [a.torque_command(p, v) if on else 0.0 for a, on, p, v in zip(self.axes, armed, pos, vel)]
+        self.plant.step(np.array(tau), np.array(armed))
+        for a, p, v, t in zip(self.axes, self.plant.pll_pos.tolist(), self.plant.pll_vel.tolist(), tau):
+            a.observe(p, v, t)
+        return sum(1 << j for j, on in enumerate(armed) if on) & 0xFF
 
     def skip(self, due: int) -> None:
         """Realtime, more than a period late (the machine stalled us): the robot kept moving,
@@ -177,7 +202,7 @@ class EmulatorCore:
     def finish(self) -> None:
         self.send_truth()
         self.finished = True
-        self.events.append(("done", {"cycle": self.n, "late": self.late, "skipped": self.skipped}))
+        self.events.append(("done", {"cycle": self.k, "late": self.late, "skipped": self.skipped}))
         self._apply_latched()
 
     # ------------------------------------------------------------- scheduling
@@ -203,7 +228,7 @@ class EmulatorCore:
         if all(a.torque_enabled for a in self.axes):
             return True
         off = [a.node_id for a in self.axes if not a.torque_enabled]
-        if self.free_run and not self.lockstep and now - self.t_start > self.cfg.emulator.start_timeout_s:
+        if self.free_run and not self.lockstep:  # a drive streams from power-on
             self.events.append(("streaming_unarmed", {"axes": off}))
             return True
         if now - self.t_start > self.cfg.runtime.lockstep_timeout_s * 10:

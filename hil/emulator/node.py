@@ -25,14 +25,19 @@ POLL_S = 0.05
 class EmulatorNode(Node):
     name = "emulator"
 
-    def __init__(self, spec: BenchSpec, free_run: bool = False, **kw):
+    def __init__(self, spec: BenchSpec, free_run: bool = False, serve_after: bool = False,
+                 forever: bool = False, **kw):
         super().__init__(**kw)
         self.spec, self.cfg = spec, spec.cfg
-        self.free_run = free_run  # behave like real drives: stream even if nobody arms the axes
+        self.free_run = free_run  # behave like real drives: stream from power-on, armed or not
+        self.serve_after = serve_after  # under `hil up`: keep serving the drives until stopped
+        self.forever = forever  # stand-alone without --duration: run until Ctrl-C
 
     def configure(self) -> None:
         self.core = EmulatorCore(self.spec, self.free_run)
         self.core.flow_window = RECORDER_WINDOW
+        if self.forever:
+            self.core.n = 2 ** 62
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
         self._buses += list(self.bus.values())
 
@@ -66,8 +71,8 @@ class EmulatorNode(Node):
         else:
             self._run_realtime()
         self.status.beat(force=True, **self.core.status())
-        # keep serving the drives (heartbeats, Set_Axis_State IDLE) until told to stop
-        self._serve_idle()
+        if self.serve_after:  # the servos' IDLE at stop still comes, and is answered
+            self._serve_idle()
 
     def _serve_idle(self) -> None:
         core = self.core
@@ -98,7 +103,7 @@ class EmulatorNode(Node):
 
     def _run_realtime(self) -> None:
         core, cfg = self.core, self.cfg
-        T, n = cfg.period_s, cfg.cycles
+        T, n = cfg.period_s, core.n
         drive = self.bus["drive"]
         busy = cfg.runtime.busy_wait_s
         late_margin = 0.25 * T
@@ -135,7 +140,7 @@ class EmulatorNode(Node):
                 msg = drive.recv(timeout=left)
                 if msg is not None:
                     core.on_frame("drive", msg)
-            core.step_plant()
+            core.step_plant(self.clock.now())
             self._flush()
             self.status.beat(**core.status())
         core.finish()

@@ -73,3 +73,24 @@ def is_realtime(meta: Mapping[str, str]) -> bool:
 def is_lockstep(meta: Mapping[str, str]) -> bool:
     """The run went as fast as the CPUs allowed: wall-clock gaps mean nothing."""
     return meta.get("mode") == LOCKSTEP
+
+
+# the run's E2E data ID (hil.run `data_id`, "0x1A2B"): CRC'd with every control frame, not sent
+DATA_ID = "data_id"
+
+
+def data_id_of(meta: Mapping[str, str]) -> int | None:
+    """The run's E2E data ID, or None for a log without one (older logs, `hil node recorder`
+    started without `--data-id`): their CRCs are checked the pre-data-ID way."""
+    raw = meta.get(DATA_ID)
+    if raw is None or raw == "":
+        return None
+    try:
+        value = int(raw, 0)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 0xFFFF:
+        from hil.errors import HilError
+
+        raise HilError(f"hil.run metadata {DATA_ID}={raw!r}: expected a 16-bit number such as 0x1A2B")
+    return value

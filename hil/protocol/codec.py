@@ -6,12 +6,14 @@ clones them for the configured joints / node ids, and the resolved databases are
 what the bench encodes with, decodes with and attaches to every log.
 
 Control frames end in an 8-bit rolling counter and a CRC-8 (SAE J1850, as AUTOSAR
-E2E profile 2) over the frame ID and the bytes before the CRC.
+E2E profile 2) over the run's data ID (when the run has one; CRC'd, not transmitted), the
+frame ID and the bytes before the CRC.
 """
 
 from __future__ import annotations
 
 import copy
+import secrets
 import struct
 from enum import IntEnum
 from dataclasses import dataclass, replace
@@ -49,6 +51,39 @@ def servo_node(joint: int) -> int:
 # CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out 0xFF; check value 0x4B), through crcmod's
 # C extension: a pure-Python table loop costs ~6 us on a 64-byte FD frame.
 crc8_j1850 = crcmod.mkCrcFun(0x11D, initCrc=0x00, rev=False, xorOut=0xFF)
+
+
+# A per-run E2E data ID (16 bits, as AUTOSAR E2E profiles 1 and 11 have) is CRC'd ahead of the
+# frame ID but never transmitted: a frame of another run (another bench on the same bus) then
+# fails the check and counts as corrupt, never applied. No data ID: the CRC is the pre-data-ID one.
+DATA_ID_BITS = 16
+
+
+def data_id_bytes(data_id: int | None) -> bytes:
+    """The data ID as the E2E CRC covers it (little-endian, like the frame ID); b"" for none."""
+    if data_id is None:
+        return b""
+    if not 0 <= data_id < 1 << DATA_ID_BITS:
+        raise ValueError(f"data ID must be in 0..0x{(1 << DATA_ID_BITS) - 1:X}, got {data_id!r}")
+    return data_id.to_bytes(DATA_ID_BITS // 8, "little")
+
+
+def new_data_id() -> int:
+    """A fresh data ID for one run (`hil up`): random, so two benches started at the same
+    instant differ (but for a 1 in 65536 chance, which the bus claim of `hil up` covers)."""
+    return secrets.randbits(DATA_ID_BITS)
+
+
+def parse_data_id(text: str) -> int:
+    """`--data-id` text (decimal or 0x hex) as a data ID; ValueError names the range."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 1 << DATA_ID_BITS:
+        raise ValueError(f"--data-id {text}: expected a {DATA_ID_BITS}-bit number, "
+                         f"0..0x{(1 << DATA_ID_BITS) - 1:X}")
+    return value
 
 
 # ------------------------------------------------------------------ resolution
@@ -207,7 +242,7 @@ class _Layout:
     counter_byte: int | None
     crc_byte: int | None
     fast: CompiledLayout
-    id_bytes: bytes  # the frame id as the E2E CRC covers it
+    id_bytes: bytes  # what the E2E CRC covers ahead of the payload: [data ID +] frame id
     need: int  # payload bytes the signals cover (little-endian): the shortest frame that carries them all
 
 
@@ -301,9 +336,16 @@ class ControlCodec(_Codec):
             return base, int(idx)
         return m.name, 0
 
-    def __init__(self, db: Database):
+    def __init__(self, db: Database, data_id: int | None = None):
         super().__init__(db)
         self.n_joints = sum(1 for lay in self._by_id.values() if lay.base == "AccRef")
+        self.data_id = data_id
+        if data_id is not None:  # the run's data ID leads every frame's CRC input (not transmitted)
+            prefix = data_id_bytes(data_id)
+            for fid, lay in self._by_id.items():
+                if lay.crc_byte is not None:
+                    lay = replace(lay, id_bytes=prefix + lay.id_bytes)
+                    self._by_id[fid] = self._by_name[lay.msg.name] = lay
 
     # builders: pure, return a can.Message ready to send
     def acc_ref(self, j: int, acc_ref: float, counter: int, hold: bool = False) -> can.Message:

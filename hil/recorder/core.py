@@ -24,8 +24,23 @@ class RecorderCore:
         self.rec = MCAPRecorder(path, {"control": spec.control, "drive": spec.drive},
                                 run_metadata(spec, metadata), run_attachments(spec))
         self.rec.event("start", node="recorder", message=str(path))
+        self.stop_fields: dict = {}
         self.t_status = -float("inf")
         self.status_counter = 0
+
+    def on_event(self, name: str, fields: dict) -> None:
+        """An event for `/hil/events`. The supervisor's `stop` (its category and reason) is held
+        and merged into the one `stop` event written when the file is finalized."""
+        if name == "stop":
+            self.stop_fields = fields
+        else:
+            self.rec.event(name, **fields)
+
+    def finalize(self) -> None:
+        """The `stop` event, then the file's summary. Safe to call twice."""
+        if not self.rec._closed:
+            self.rec.event("stop", **{**self.stop_fields, "node": "recorder"})
+            self.rec.stop()
 
     def next_wakeup(self) -> float:
         return self.t_status + STATUS_S

@@ -109,7 +109,7 @@ class RecorderNode(Node):
         for line in lines:
             try:
                 ev = json.loads(line)
-                self.rec.event(ev.pop("event", "event"), **ev)
+                self.core.on_event(ev.pop("event", "event"), ev)
             except (ValueError, AttributeError):
                 pass
 
@@ -147,8 +147,7 @@ class RecorderNode(Node):
         if self.rec is not None:
             for name, b in self.bus.items():
                 self.rec.stats[name].kernel_dropped = int(getattr(b, "rx_dropped", 0))
-            self.rec.event("stop", node="recorder")
-            self.rec.stop()
+            self.core.finalize()
             self.status.event("finalized", path=str(self.path),
                               frames={n: s.frames for n, s in self.rec.stats.items()},
                               corrupt={n: s.corrupt for n, s in self.rec.stats.items()})

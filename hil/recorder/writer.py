@@ -229,6 +229,8 @@ def run_metadata(spec: BenchSpec, extra: dict | None = None) -> dict[str, str]:
                              for n, b in spec.buses.items()}),
         "limits": json.dumps([lim.model_dump() for lim in cfg.limits]),
     }
+    if spec.data_id is not None:  # the E2E data ID every control CRC covers (not in the frames)
+        meta["data_id"] = f"0x{spec.data_id:04X}"
     meta.update({k: str(v) for k, v in (extra or {}).items()})
     return meta
 

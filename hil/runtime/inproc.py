@@ -30,6 +30,7 @@ from hil.emulator.core import EmulatorCore
 from hil.errors import HilError, NodeFault
 from hil.recorder.core import RecorderCore
 from hil.runtime.spec import BenchSpec
+from hil.runtime.stops import StopCategory
 from hil.runtime.supervisor import RunResult
 from hil.servo.core import ServoCore
 
@@ -65,7 +66,7 @@ class InprocEngine:
     def _event(self, node: str, name: str, fields: dict) -> None:
         ev = {"node": node, "event": name, **fields}
         self.events.append(ev)
-        self.recorder.rec.event(name, **{k: v for k, v in ev.items() if k != "event"})
+        self.recorder.on_event(name, {k: v for k, v in ev.items() if k != "event"})
 
     def _collect(self, core) -> None:
         out = core.take()
@@ -153,6 +154,9 @@ class InprocEngine:
             reason = "interrupted (Ctrl-C)"
             self._event("supervisor", "bench_interrupted", {"message": reason})
         finally:
+            cat = StopCategory.CONTROLLED
+            self._event("supervisor", "stop", {"category": int(cat), "category_name": cat.describe(),
+                                               "reason": reason, "t_detect_ns": int((self.wall0 + self.now) * 1e9)})
             self._stop()
         stats = {"frames": {b: s.frames for b, s in self.recorder.rec.stats.items()}}
         done = min([self.controller.k + 1, *(s.k for s in self.servos)])
@@ -167,5 +171,4 @@ class InprocEngine:
                 self._collect(s)
             self._deliver()
         finally:
-            self.recorder.rec.event("stop", node="recorder")
-            self.recorder.rec.stop()
+            self.recorder.finalize()

@@ -55,6 +55,7 @@ class StopFlag:
     def __init__(self, install: bool = True):
         self._set = False
         self.signal = 0
+        self.count = 0  # signals received: a second one asks for an immediate stop
         if install:
             for s in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(s, self._handler)
@@ -62,6 +63,7 @@ class StopFlag:
     def _handler(self, signum, _frame):
         self._set = True
         self.signal = signum
+        self.count += 1
 
     def set(self) -> None:
         self._set = True

@@ -22,6 +22,7 @@ class BenchSpec:
     dob: bool = True
     torque_enabled: bool = True
     rt: bool = False
+    data_id: int | None = None  # the run's E2E data ID (`hil up` picks one); None: the pre-data-ID CRC
 
     @classmethod
     def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> "BenchSpec":
@@ -32,21 +33,37 @@ class BenchSpec:
 
     @cached_property
     def control(self) -> codec.ControlCodec:
-        return codec.ControlCodec(codec.resolve_control_db(self.cfg.n_joints))
+        return codec.ControlCodec(codec.resolve_control_db(self.cfg.n_joints), self.data_id)
 
     @cached_property
     def drive(self) -> codec.DriveCodec:
         return codec.DriveCodec(codec.resolve_drive_db([j.node_id for j in self.cfg.joints]))
 
-    def probe(self) -> None:
+    def probe(self, emulator: bool = True) -> None:
         """Open and close every bus once (creating vcanN where needed), so a bus that cannot
-        be opened fails `hil up` with one line before any process starts."""
-        errors = []
-        for name in self.buses:  # every bus, so one message names every fix
+        be opened fails `hil up` with one line before any process starts. Every bus is claimed
+        for this process (`busmod.claim`: a second `hil up` on the same bus is refused), and must
+        be quiet for `busmod.LISTEN_S` (a frame there is someone else's). Without our emulator
+        (`emulator=False`) the drives are expected to talk: the drive bus is not listened to, and
+        on the control bus what an emulator sends (its NodeStatus, sim-only frames) is allowed."""
+        listen = ("control", "drive") if emulator else ("control",)
+        allow = {} if emulator else {"control": {
+            m.frame_id for m in self.control.db.messages
+            if "emulator" in m.senders or m.name == f"NodeStatus_{codec.NODE_EMULATOR}"}}
+        errors, opened = [], {}
+        for name, rb in self.buses.items():  # every bus, so one message names every fix
             try:
-                self.open(name).shutdown()
+                busmod.claim(rb)
+                opened[name] = self.open(name)
             except BusError as err:
                 errors.append(str(err))
+        try:
+            if not errors:
+                heard = busmod.listen({n: b for n, b in opened.items() if n in listen}, allow=allow)
+                errors += [busmod.heard_message(self.buses[n], msg) for n, msg in heard.items()]
+        finally:
+            for b in opened.values():
+                b.shutdown()
         if errors:
             raise BusError("; ".join(errors))
 

@@ -23,6 +23,7 @@ from typing import Callable
 
 from hil.runtime.spec import BenchSpec
 from hil.errors import HilError
+from hil.runtime.stops import StopCategory
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
 RECORDER_GRACE_S = 5.0  # the recorder drains (at most 3.2 s) and finalizes; never cut that short
@@ -45,6 +46,9 @@ class Proc:
     ready: bool = False
     fields: dict = field(default_factory=dict)
     finalized: dict | None = None
+    role: str = ""
+    joint: int | None = None
+    pidfd: int | None = None  # readable when the process has exited: death is seen at once
 
 
 @dataclass
@@ -65,9 +69,13 @@ class RunResult:
 
 def node_argv(role: str, ref: str, spec: BenchSpec, overrides: list[str], joint: int | None = None,
               out: Path | None = None) -> list[str]:
+    from hil.transport.bus import spec_of
+
     argv = [sys.executable, "-m", "hil.cli", "node", role, ref, *overrides]
     for name, rb in spec.buses.items():
-        argv += ["--bus", f"{name}={rb.backend}:{rb.channel}"]
+        argv += ["--bus", f"{name}={spec_of(rb)}"]  # udp: the group and the port
+    if spec.data_id is not None:
+        argv += ["--data-id", f"0x{spec.data_id:04X}"]
     if spec.lockstep:
         argv.append("--lockstep")
     if not spec.dob:
@@ -78,6 +86,8 @@ def node_argv(role: str, ref: str, spec: BenchSpec, overrides: list[str], joint:
         argv.append("--rt")
     if joint is not None:
         argv += ["--joint", str(joint)]
+    if role == "emulator":
+        argv.append("--serve-after")
     if out is not None:
         argv += ["--out", str(out)]
     return argv
@@ -94,6 +104,8 @@ class Supervisor:
         self.events: list[dict] = []
         self.reason = ""
         self._stop_requested = False
+        self.fault_proc: Proc | None = None
+        self.drive_tx = None
 
     # -------------------------------------------------------------- processes
     def _spawn(self, name: str, role: str, joint: int | None = None) -> Proc:
@@ -102,13 +114,18 @@ class Supervisor:
         p = subprocess.Popen(argv, stdout=subprocess.PIPE, stdin=subprocess.PIPE if role == "recorder" else
                              subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True, env=node_env())
         os.set_blocking(p.stdout.fileno(), False)
-        proc = Proc(name, p)
+        proc = Proc(name, p, role=role, joint=joint)
         self.sel.register(p.stdout, selectors.EVENT_READ, proc)
+        try:
+            proc.pidfd = os.pidfd_open(p.pid)
+            self.sel.register(proc.pidfd, selectors.EVENT_READ, proc)
+        except (AttributeError, OSError):
+            pass  # no pidfd (old kernel): the closing stdout pipe still tells
         self.procs.append(proc)
         return proc
 
     def _recorder(self) -> Proc | None:
-        return next((p for p in self.procs if p.name == "recorder"), None)
+        return next(iter(self._role("recorder")), None)
 
     def _forward(self, ev: dict) -> None:
         self.events.append(ev)
@@ -124,6 +141,12 @@ class Supervisor:
     def _pump(self, timeout: float) -> None:
         for key, _ in self.sel.select(timeout):
             proc: Proc = key.data
+            if key.fileobj == proc.pidfd:
+                self.sel.unregister(proc.pidfd)
+                os.close(proc.pidfd)
+                proc.pidfd = None
+                proc.popen.poll()  # reap it: its exit code is known from here on
+                continue
             try:
                 chunk = os.read(key.fd, 65536)
             except BlockingIOError:
@@ -152,20 +175,48 @@ class Supervisor:
                         ev = {k: v for k, v in msg.items() if k != "type"}
                         self._forward(ev)
 
-    def _check(self) -> str | None:
+    def _check(self, cycle: int | None = None) -> str | None:
+        """The first fault: a node that died (exit code not 0) or fell silent, named with the
+        bench's `cycle` (default: the node's last reported one). Sets `fault_proc`."""
         now = time.monotonic()
         silent = self.spec.cfg.runtime.heartbeat_timeout_s
         for p in self.procs:
             rc = p.popen.poll()
+            why = None
             if rc is not None and rc != 0:
-                err = p.popen.stderr.read().decode(errors="replace").strip().splitlines() if p.popen.stderr else []
-                fault = next((e for e in reversed(self.events) if e.get("node") == p.name
-                              and e.get("event") == "fault"), None)
-                why = fault["message"] if fault else (err[-1] if err else f"exit code {rc}")
-                return f"{p.name} died at cycle {p.cycle}: {why}"
-            if rc is None and now - p.last_beat > silent:
-                return f"{p.name} heartbeat silent for {now - p.last_beat:.1f} s since cycle {p.cycle}"
+                if rc < 0:
+                    why = f"killed by {signal.Signals(-rc).name}"
+                else:
+                    fault = next((e for e in reversed(self.events) if e.get("node") == p.name
+                                  and e.get("event") == "fault"), None)
+                    err = p.popen.stderr.read().decode(errors="replace").strip().splitlines() if p.popen.stderr else []
+                    why = fault["message"] if fault else (err[-1] if err else f"exit code {rc}")
+                why = f"{p.name} died at cycle {p.cycle if cycle is None else cycle}: {why}"
+            elif rc is None and now - p.last_beat > silent:
+                why = f"{p.name} silent for {now - p.last_beat:.1f} s, since its cycle {p.cycle}"
+            if why:
+                self.fault_proc = p
+                return why
         return None
+
+    def _safe_stop(self, reason: str) -> None:
+        """A fault: the dead servo's axis gets Estop at once (its drive's watchdog would
+        disarm it too); one `stop` event with the category and the reason goes to the log.
+        Every other axis then makes a controlled stop as the nodes are stopped."""
+        p, t_detect = self.fault_proc, time.time_ns()
+        estop = None
+        if p is not None and p.role == "servo" and self.drive_tx is not None:
+            node = self.spec.cfg.joints[p.joint].node_id
+            try:
+                self.drive_tx.send(self.estop_frames[node])
+                estop = node
+            except Exception:  # noqa: BLE001 - the stop goes on whatever the bus does
+                pass
+        category = StopCategory.CONTROLLED if p is None or p.role != "emulator" else StopCategory.UNCONTROLLED
+        self._forward({"event": "stop", "node": "supervisor", "category": int(category),
+                       "category_name": category.describe(), "reason": reason,
+                       "fault_node": p.name if p else None, "t_detect_ns": t_detect,
+                       **({"estop_axis": estop} if estop is not None else {})})
 
     def _wait_ready(self, proc: Proc, timeout: float = 60.0) -> None:
         deadline = time.monotonic() + timeout
@@ -229,13 +280,21 @@ class Supervisor:
         self._stop_requested = True
 
     # ------------------------------------------------------------------ run
+    def _role(self, role: str) -> list[Proc]:
+        return [p for p in self.procs if p.role == role]
+
     def run(self) -> RunResult:
         cfg = self.spec.cfg
         n = cfg.cycles
         t_start = time.monotonic()
         ok = False
+        done = 0
         old = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            # sends only (Estop to a dead servo's axis), so its receive queue stays small; the
+            # frames are built now, so that a fault costs a send and no DBC resolution
+            self.drive_tx = self.spec.open("drive", [], rcvbuf=1 << 16)
+            self.estop_frames = {j.node_id: self.spec.drive.estop(j.node_id) for j in cfg.joints}
             order = [("recorder", "recorder", None)]
             if self.emulator:
                 order.append(("emulator", "emulator", None))
@@ -247,11 +306,13 @@ class Supervisor:
                     self.wait_for_drives()
             self._forward({"event": "bench_started", "node": "supervisor", "mode":
                            "lockstep" if self.spec.lockstep else "realtime", "cycles": n})
-            workers = [p for p in self.procs if p.name.startswith(("servo", "controller"))]
+            workers = self._role("servo") + self._role("controller")
+            emu = next(iter(self._role("emulator")), None)
             rate_t, rate_c = time.monotonic(), 0
             while True:
                 self._pump(0.05)
-                why = self._check()
+                done = emu.cycle if emu is not None and not self.spec.lockstep else min(p.cycle for p in workers)
+                why = self._check(done)
                 if why:
                     self.reason = why
                     break
@@ -262,10 +323,9 @@ class Supervisor:
                     ok = all(p.cycle >= n for p in workers)
                     self.reason = "complete" if ok else "nodes stopped before the last cycle"
                     break
-                servos = [p for p in workers if p.name.startswith("servo")]
                 if not self.spec.lockstep and (
                         any(e.get("node") == "emulator" and e.get("event") == "done" for e in self.events)
-                        or (not self.emulator and all(p.popen.poll() == 0 for p in servos))):
+                        or (not self.emulator and all(p.popen.poll() == 0 for p in self._role("servo")))):
                     # realtime: the plant's clock ends the run (or, with real drives, the servos'
                     # count of samples); the controller, which follows them, is then stopped
                     ok, self.reason = True, "complete"
@@ -275,41 +335,48 @@ class Supervisor:
                 if now - rate_t >= 0.5:
                     rate, rate_t, rate_c = (cyc - rate_c) / (now - rate_t), now, cyc
                     self.on_status(self._status_line(cyc, n, rate))
+            self._safe_stop(self.reason)
             if not ok:
                 self._forward({"event": "bench_fault" if self.reason != "interrupted (Ctrl-C)" else
                                "bench_interrupted", "node": "supervisor", "message": self.reason})
             else:
                 self._forward({"event": "bench_complete", "node": "supervisor", "cycles": n})
         finally:
-            # reverse start order: controller, servos, emulator, recorder last (it drains)
-            for p in reversed(self.procs):
-                if p.name != "recorder":
-                    self._terminate([p])
-            rec = self._recorder()
-            if rec is not None:
-                if rec.popen.stdin:
-                    try:
-                        rec.popen.stdin.close()
-                    except OSError:
-                        pass
-                self._terminate([rec], RECORDER_GRACE_S)
-                self._pump(0.0)
+            self._stop_nodes()
             for s, h in old.items():
                 signal.signal(s, h)
         rec = self._recorder()
         if rec is not None and rec.finalized is None and ok:
             ok, self.reason = False, "the recorder did not confirm a finalized log"
-        workers = [p for p in self.procs if p.name.startswith(("servo", "controller"))]
-        emu = next((p for p in self.procs if p.name == "emulator"), None)
-        done = emu.cycle if emu is not None and not self.spec.lockstep else min((p.cycle for p in workers), default=0)
-        return RunResult(self.path, ok, self.reason, done, n,
+        return RunResult(self.path, ok, self.reason, n if ok else done, n,
                          time.monotonic() - t_start, self.events,
                          (rec.finalized or {}) if rec else {})
 
+    def _stop_nodes(self) -> None:
+        """The controller and every servo at once (each servo holds on its own DOB loop for
+        `servo.stop_hold_s`, whatever the controller says, then sets its axis IDLE: a
+        controlled stop), then the emulator (after the servos' IDLE), the recorder last (it
+        drains). Safe to call twice."""
+        hold = self.spec.cfg.servo.stop_hold_s
+        self._terminate(self._role("controller") + self._role("servo"), STOP_GRACE_S + hold)
+        self._terminate(self._role("emulator"))
+        rec = self._recorder()
+        if rec is not None:
+            if rec.popen.stdin:
+                try:
+                    rec.popen.stdin.close()
+                except OSError:
+                    pass
+            self._terminate([rec], RECORDER_GRACE_S)
+            self._pump(0.0)
+        if self.drive_tx is not None:
+            self.drive_tx.shutdown()
+            self.drive_tx = None
+
     def _status_line(self, cyc: int, n: int, rate: float) -> dict:
-        emu = next((p for p in self.procs if p.name == "emulator"), None)
+        emu = next(iter(self._role("emulator")), None)
         stale = sum(int(p.fields.get("stale", 0)) for p in self.procs)
-        servos = [p.fields for p in self.procs if p.name.startswith("servo")]
+        servos = [p.fields for p in self._role("servo")]
         return {"cycle": cyc, "cycles": n, "rate": rate, "late": int(emu.fields.get("misses", 0)) if emu else 0,
                 "stale": stale, "lat_p50_ms": max((f.get("lat_p50_ms", 0.0) for f in servos), default=0.0),
                 "lat_max_ms": max((f.get("lat_max_ms", 0.0) for f in servos), default=0.0),

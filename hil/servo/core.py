@@ -11,6 +11,9 @@ in what a servo does on CAN:
   and count a stale input when it is missing;
 - send JointState(k) first (the controller's AccRef(k) is the loop's critical path), then
   the torque, and NodeStatus every 10 cycles;
+- a controlled stop (`begin_stop`, stop category 1): the axis holds where it is on its own
+  DOB loop for `servo.stop_hold_s`, whatever the controller says, then goes IDLE; without
+  encoder samples (the emulator or the drive gone) it goes IDLE at the end of the hold;
 - at any stop: zero torque and IDLE (`shutdown`, safe to call twice).
 
 A runner feeds `on_frame` and calls `poll(now)`; `next_wakeup()` says when `poll` must run
@@ -59,6 +62,8 @@ class ServoCore:
         self.lockstep = spec.lockstep
         self.n = spec.cfg.cycles
         self.bringup_timeout = sc.bringup_timeout_s
+        self.stop_hold_s = sc.stop_hold_s
+        self.stop_at: float | None = None  # a controlled stop ends then
         self.input_timeout = spec.cfg.runtime.lockstep_timeout_s if self.lockstep else sc.encoder_timeout_s
         self.s = ServoState()
         self.bringup = Bringup()
@@ -130,9 +135,20 @@ class ServoCore:
         return self.acc_ref is not None and self.acc_ref[0] == (k - 1) & 0xFF
 
     # ------------------------------------------------------------------ decisions
+    def begin_stop(self, now: float) -> None:
+        """A controlled stop: hold for `servo.stop_hold_s`, then done (the runner shuts down)."""
+        if self.stage is not Stage.RUN:
+            self.stage = Stage.DONE
+        elif self.stop_at is None:
+            self.stop_at = now + self.stop_hold_s
+            self.events.append(("controlled_stop", {"axis": self.node, "cycle": self.k,
+                                                    "hold_s": self.stop_hold_s}))
+
     def next_wakeup(self) -> float | None:
         if self.stage is Stage.DONE:
             return None
+        if self.stop_at is not None:
+            return self.stop_at
         if self.stage is Stage.BRINGUP:
             return self.t_poll + 0.01  # the bring-up's own timeouts need polls without frames
         return None if self.t_wait is None else self.t_wait + self._timeout()
@@ -178,12 +194,15 @@ class ServoCore:
 
     def _run(self, now: float) -> None:
         while self.stage is Stage.RUN:
+            if self.stop_at is not None and now >= self.stop_at:
+                self.stage = Stage.DONE
+                return
             if not self.enc:
                 if now - self.t_wait > self.input_timeout:
                     raise self._fault(f"encoder estimate of drive node {self.node} missing")
                 return
             if self.lockstep:
-                if self.k > 0 and not self.acc_ref_in():
+                if self.k > 0 and not self.acc_ref_in() and self.stop_at is None:
                     if now - self.t_wait > self.input_timeout:
                         raise self._fault(f"no AccRef for cycle {self.k - 1} (lockstep timeout)")
                     return
@@ -226,7 +245,7 @@ class ServoCore:
         else:
             self.stale += 1
             acc, hold = None, False
-        self.s, out = servo_step(self.p, self.s, ServoInputs(q, q_dot, acc, hold))
+        self.s, out = servo_step(self.p, self.s, ServoInputs(q, q_dot, acc, hold or self.stop_at is not None))
         self.frames.append(("control", self.cc.joint_state(
             self.j, k, Q=q, Qd=q_dot, TauDisHat=out.tau_dis_hat, Iq=out.i_q,
             DobActive=int(self.p.dob_enabled), Saturated=int(out.saturated),

@@ -53,12 +53,22 @@ class ServoNode(Node):
                 self._poll()
                 self.status.beat(state=stage.value, cycle=0)
 
+    def _wait_s(self) -> float:
+        wake = self.core.next_wakeup()
+        return POLL_S if wake is None else min(POLL_S, max(0.0, wake - self.clock.now()))
+
     def run(self) -> None:
+        """Until the last cycle; a stop signal (SIGTERM, Ctrl-C) makes a controlled stop, a
+        second one an immediate one."""
         core, lockstep = self.core, self.spec.lockstep
         drive, control = self.bus["drive"], self.bus["control"]
-        while not self.stop and not core.done:
+        while not core.done:
+            if self.stop:
+                if self.stop.count > 1:
+                    break
+                core.begin_stop(self.clock.now())
             if not core.enc:  # waiting for the encoder sample
-                msg = drive.recv(timeout=POLL_S)
+                msg = drive.recv(timeout=self._wait_s())
                 if msg is not None:
                     self._feed("drive", msg)
                     if not lockstep and core.enc:
@@ -66,8 +76,8 @@ class ServoNode(Node):
                             drain(drive, lambda m: self._feed("drive", m))
                         # AccRef(k) cannot precede our JointState(k): none is queued behind (k-1)'s
                         drain(control, lambda m: self._feed("control", m), until=core.acc_ref_in)
-            elif lockstep and core.k > 0 and not core.acc_ref_in():
-                msg = control.recv(timeout=POLL_S)
+            elif lockstep and core.k > 0 and not core.acc_ref_in() and core.stop_at is None:
+                msg = control.recv(timeout=self._wait_s())
                 if msg is not None:
                     self._feed("control", msg)
             self._poll()

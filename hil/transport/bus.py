@@ -8,11 +8,14 @@ Specs: `socketcan` (vcanN created when missing and permitted; kernel receive fil
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import socket
 import struct
 import subprocess
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,6 +57,20 @@ class ResolvedBus:
         return f"{self.name}={self.backend}:{where} ({rate})"
 
 
+def parse_udp_channel(name: str, chan: str, default_port: int) -> tuple[str, int]:
+    """`udp` specs: `udp`, `udp:GROUP`, `udp:GROUP:PORT` or `udp::PORT` (the default group)."""
+    group, sep, port = chan.partition(":")
+    if not sep:
+        return group, default_port
+    try:
+        value = int(port)
+    except ValueError:
+        value = 0
+    if not 1024 <= value <= 65535:
+        raise BusError(f"--bus {name}=udp:{chan}: expected udp:GROUP:PORT with a port in 1024..65535")
+    return group, value
+
+
 def resolve(name: str, cfg: BusConfig, spec: str | None = None) -> ResolvedBus:
     spec = spec or cfg.spec
     fd = cfg.data_bitrate is not None
@@ -65,8 +82,9 @@ def resolve(name: str, cfg: BusConfig, spec: str | None = None) -> ResolvedBus:
         else:
             iface, notice = "udp", f"{name} bus: auto chose udp on loopback (this kernel has no AF_CAN)"
     if iface == "udp":
-        return ResolvedBus(name, "udp", chan or UDP_GROUP[name], fd, cfg.bitrate, cfg.data_bitrate,
-                           cfg.udp_port, notice)
+        group, port = parse_udp_channel(name, chan, cfg.udp_port)
+        return ResolvedBus(name, "udp", group or UDP_GROUP[name], fd, cfg.bitrate, cfg.data_bitrate, port,
+                           notice)
     return ResolvedBus(name, iface, chan or cfg.channel, fd, cfg.bitrate, cfg.data_bitrate, 0, notice)
 
 
@@ -197,3 +215,82 @@ def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None, rcvbuf: int
         raise
     except Exception as exc:  # python-can raises many types; one clear line
         raise BusError(f"cannot open {rb.describe()}: {exc}") from exc
+
+
+# ------------------------------------------------------------------ a bus in use
+LISTEN_S = 0.3  # the bench's nodes heartbeat every 10 ms and the drives every 100 ms
+_claims: dict[str, socket.socket] = {}  # held until this process exits
+
+
+def spec_of(rb: ResolvedBus) -> str:
+    """The `--bus NAME=SPEC` that selects exactly this bus (udp: group and port)."""
+    if rb.backend == "udp":
+        return f"{rb.backend}:{rb.channel}:{rb.port}"
+    return f"{rb.backend}:{rb.channel}"
+
+
+def _another(rb: ResolvedBus) -> str:
+    """A `--bus` option for a free-looking alternative, for the refusal message."""
+    if rb.backend == "udp":
+        return f"--bus {rb.name}=udp:{rb.channel}:{rb.port + 2 if rb.port + 2 <= 65535 else 1024}"
+    head = rb.channel.rstrip("0123456789")
+    if rb.backend == "socketcan" and head == "vcan" and rb.channel != head:
+        return f"--bus {rb.name}=socketcan:vcan{int(rb.channel[len(head):]) + 2}"
+    return f"--bus {rb.name}={rb.backend}:CHANNEL"
+
+
+def busy_message(rb: ResolvedBus, why: str) -> str:
+    """The one line that refuses a bus in use: which bus, why, and how to choose another."""
+    return (f"{rb.name} bus {spec_of(rb)} is in use ({why}); stop that bench or choose another "
+            f"{'group:port' if rb.backend == 'udp' else 'channel'}, e.g. {_another(rb)}")
+
+
+def claim(rb: ResolvedBus) -> None:
+    """Hold this bus for this process's life, so that a second `hil up` on the same host (and
+    network namespace, the scope of loopback multicast and of vcan) is refused even when both
+    start at the same instant, before either has sent a frame. The claim is an abstract unix
+    socket named after the bus: the kernel frees it when the process ends, however it ends.
+    Raises BusError (`busy_message`) when another process holds it."""
+    key = spec_of(rb)
+    if key in _claims or not sys.platform.startswith("linux"):
+        return
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        sock.bind(b"\0hil-bench-bus:" + key.encode())
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise BusError(busy_message(rb, "another `hil up` on this host holds it")) from None
+        return  # no abstract sockets here: the listening check still applies
+    _claims[key] = sock
+
+
+def release(rb: ResolvedBus) -> None:
+    sock = _claims.pop(spec_of(rb), None)
+    if sock is not None:
+        sock.close()
+
+
+def listen(buses: dict[str, can.BusABC], seconds: float = LISTEN_S,
+           allow: dict[str, set[int]] | None = None) -> dict[str, can.Message]:
+    """Listen on open buses together for `seconds`: the first frame heard on each, but for the
+    ids `allow`ed on it (a bus that is quiet is left out). A bench's own nodes are not started
+    yet, so a frame is someone else's."""
+    allow = allow or {}
+    heard: dict[str, can.Message] = {}
+    deadline = time.monotonic() + seconds
+    while len(heard) < len(buses):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        quiet = [n for n in buses if n not in heard]
+        step = min(left, 0.01) if len(quiet) > 1 else left
+        for name in quiet:
+            msg = buses[name].recv(timeout=step)
+            if msg is not None and msg.arbitration_id not in allow.get(name, ()):
+                heard[name] = msg
+    return heard
+
+
+def heard_message(rb: ResolvedBus, msg: can.Message, seconds: float = LISTEN_S) -> str:
+    return busy_message(rb, f"heard frame 0x{msg.arbitration_id:X} within {seconds:g} s before starting")

@@ -1,0 +1,70 @@
+"""How a faulted run stopped, from the log alone: when the fault was detected after its onset,
+and when each axis was safe.
+
+- onset: the last frame the faulted node sent before the supervisor saw it die (a servo's
+  JointState and torque, the controller's AccRef and heartbeat, the emulator's encoder
+  estimates): the log's best bound of the moment it stopped working;
+- detect_ms: the `stop` event's detection time (`t_detect_ns`) after the onset;
+- safe_ms.<joint>: the first heartbeat of the joint's drive that reports IDLE after the onset
+  (torque off, brake on), after the onset. A joint whose drive never reported IDLE gets null.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import yaml
+
+from firmware_sim.odrive import AxisState
+from hil.logfile import CONFIG_YAML
+
+
+def _node_ids(view) -> list[int]:
+    try:
+        return [int(j["node_id"]) for j in yaml.safe_load(view.log.attachments[CONFIG_YAML])["joints"]]
+    except (KeyError, TypeError, ValueError, yaml.YAMLError):
+        return []
+
+
+def _sent_by(view, node: str, nodes: list[int]) -> list[tuple[str, str]]:
+    """(bus, message) of what `node` sends."""
+    if node.startswith("servo") and node[5:].isdigit() and int(node[5:]) < len(nodes):
+        j = int(node[5:])
+        return [("control", f"JointState_J{j}"), ("drive", f"Axis{nodes[j]}_Set_Input_Torque")]
+    if node == "controller":
+        return [("control", f"AccRef_J{j}") for j in range(len(nodes))] + [("control", "NodeStatus_0")]
+    if node == "emulator":
+        return [("drive", f"Axis{n}_Get_Encoder_Estimates") for n in nodes]
+    return []
+
+
+def fault_figures(view) -> dict | None:
+    """The `faults` section, for a run that stopped on a fault (a `stop` event naming the node)."""
+    stop = next((e for e in reversed(view.log.events) if e.get("event") == "stop" and e.get("fault_node")), None)
+    if stop is None or "t_detect_ns" not in stop:
+        return None
+    nodes, names = _node_ids(view), view.joints
+    t_detect = int(stop["t_detect_ns"])
+    onset = None
+    for bus, name in _sent_by(view, stop["fault_node"], nodes):
+        m = view.message(bus, name)
+        fr = view.frames(bus, m.frame_id) if m is not None else None
+        if fr is not None and len(fr.t):
+            before = fr.t[fr.t <= t_detect]
+            if len(before):
+                onset = int(before.max()) if onset is None else max(onset, int(before.max()))
+    out = {"node": stop["fault_node"], "category": stop.get("category"), "reason": stop.get("reason", "")}
+    if onset is None:  # the node never sent anything: the log cannot date the onset
+        return {**out, "detect_ms": None, "safe_ms": {}}
+    out["detect_ms"] = round((t_detect - onset) / 1e6, 3)
+    safe = {}
+    for name, node in zip(names, nodes):
+        hb = view.decoded("drive", f"Axis{node}_Heartbeat")
+        t_safe = None
+        if hb is not None:
+            fr, sig = hb
+            idle = (np.asarray(sig["Axis_State"]) == AxisState.IDLE) & (fr.t >= onset)
+            if idle.any():
+                t_safe = int(fr.t[idle].min())
+        safe[name] = None if t_safe is None else round((t_safe - onset) / 1e6, 3)
+    out["safe_ms"] = safe
+    return out

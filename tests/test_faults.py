@@ -1,0 +1,145 @@
+"""kill -9 of each role in a realtime run: the bench exits non-zero at once naming the role,
+every axis ends safe in bounded time, and the log (read by `hil inspect`) says how."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil import config
+from hil.analysis.view import LogView
+from hil.logfile import load
+from tests.conftest import Bench, hil_argv
+
+pytestmark = pytest.mark.multiprocess
+
+CFG, _ = config.load("paper-fig15")
+T = CFG.period_s
+WATCHDOG_S = CFG.emulator.drive.watchdog_timeout_s
+EXIT_S = 0.5
+
+
+def _children(pid: int) -> dict[int, list[str]]:
+    out = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+                with open(f"/proc/{d}/cmdline") as fh:
+                    cmd = fh.read().split("\0")
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid == pid:
+                out[int(d)] = cmd
+    return out
+
+
+def _node_pid(sup: int, role: str, joint: int | None = None) -> int | None:
+    for pid, cmd in _children(sup).items():
+        if "node" in cmd and role in cmd and (joint is None or cmd[cmd.index("--joint") + 1] == str(joint)):
+            return pid
+    return None
+
+
+def kill_run(out: Path, role: str, joint: int | None = None) -> tuple[int, float, str, Path]:
+    """A realtime fig15 run with `role` killed (SIGKILL) a second into its cycles."""
+    b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "6", "--out", str(out)))
+    try:
+        deadline = time.monotonic() + 60
+        while _node_pid(b.p.pid, "controller") is None:  # started last: the cycles are on
+            assert b.p.poll() is None and time.monotonic() < deadline, "the bench did not start"
+            time.sleep(0.05)
+        time.sleep(1.0)
+        victim = _node_pid(b.p.pid, role, joint)
+        os.kill(victim, signal.SIGKILL)
+        t_kill = time.monotonic()
+        r = b.wait(timeout=60)
+        exit_s = time.monotonic() - t_kill
+    finally:
+        b.kill()
+    return r.returncode, exit_s, r.stderr, Path(r.stdout.strip().splitlines()[-1])
+
+
+def inspect(path: Path) -> dict:
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", "--json", str(path)], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr  # the log is readable, whatever died
+    return json.loads(r.stdout)
+
+
+def holding_after(path: Path, t_ns: int, joints: list[int]) -> dict[int, bool]:
+    """Whether each joint's servo reported Holding after `t_ns`."""
+    view = LogView(load(path))
+    out = {}
+    for j in joints:
+        fr, sig = view.decoded("control", f"JointState_J{j}")
+        after = fr.t > t_ns
+        out[j] = bool((sig["Holding"][after] == 1).any())
+    return out
+
+
+def exit_line(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.startswith("hil: ") and "cycles in" in ln]
+    assert len(lines) == 1, stderr
+    return lines[0]
+
+
+def stop_event(rep: dict) -> dict:
+    stops = [e for e in rep["events"] if e["event"] == "stop"]
+    assert len(stops) == 1, stops  # one stop event, with the category and the reason
+    return stops[0]
+
+
+def test_killed_servo_axis_is_disarmed_and_the_others_hold_then_idle(tmp_path):
+    rc, exit_s, err, path = kill_run(tmp_path, "servo", 1)
+    line = exit_line(err)
+    assert rc != 0 and exit_s < EXIT_S and "servo1 died" in line, (exit_s, line)
+    rep = inspect(path)
+    stop, f = stop_event(rep), rep["faults"]
+    assert stop["category"] == 1 and stop["estop_axis"] == CFG.joints[1].node_id
+    assert f["node"] == "servo1" and f["detect_ms"] >= 0  # from its last frame to the supervisor's detection
+    safe = f["safe_ms"]
+    assert safe["shoulder"] <= 1e3 * (WATCHDOG_S + 2 * T), safe  # Estop (or the watchdog) disarmed it
+    assert all(v is not None for v in safe.values()), safe  # every axis ended IDLE
+    onset = [e for e in rep["events"] if e["event"] == "stop"][0]["t_detect_ns"]
+    assert holding_after(path, onset - int(5e6), [0, 2]) == {0: True, 2: True}  # the others held first
+
+
+def test_killed_controller_makes_every_servo_hold_then_idle(tmp_path):
+    rc, exit_s, err, path = kill_run(tmp_path, "controller")
+    line = exit_line(err)
+    assert rc != 0 and exit_s < EXIT_S and "controller died" in line, (exit_s, line)
+    rep = inspect(path)
+    assert stop_event(rep)["category"] == 1 and rep["faults"]["node"] == "controller"
+    assert all(v is not None for v in rep["faults"]["safe_ms"].values())
+    onset = stop_event(rep)["t_detect_ns"] - int(20e6)
+    assert holding_after(path, onset, [0, 1, 2]) == {0: True, 1: True, 2: True}
+
+
+def test_killed_emulator_stops_the_bench_and_the_servos_set_idle(tmp_path):
+    rc, exit_s, err, path = kill_run(tmp_path, "emulator")
+    line = exit_line(err)
+    assert rc != 0 and exit_s < EXIT_S and "emulator died" in line, (exit_s, line)
+    rep = inspect(path)
+    stop = stop_event(rep)
+    assert stop["category"] == 0 and rep["faults"]["node"] == "emulator"
+    view = LogView(load(path))
+    for j in CFG.joints:  # with the drives gone, each servo still commands its axis IDLE
+        fr, sig = view.decoded("drive", f"Axis{j.node_id}_Set_Axis_State")
+        assert sig["Axis_Requested_State"][fr.t > stop["t_detect_ns"] - int(20e6)].tolist()[-1:] == [1]
+
+
+def test_killed_recorder_stops_the_bench_and_its_log_stays_readable(tmp_path):
+    rc, exit_s, err, path = kill_run(tmp_path, "recorder")
+    line = exit_line(err)
+    assert rc != 0 and exit_s < EXIT_S and "recorder died" in line, (exit_s, line)
+    rep = inspect(path)
+    assert rep["integrity"]["truncated"] and rep["cycles"] > 100  # cut, not lost
