@@ -162,7 +162,8 @@ def up(
 
             res = InprocEngine(spec, path, show).run()
         else:
-            res = Supervisor(spec, scenario, _overrides(duration, seed), path, show, emulator=not no_emulator).run()
+            res = Supervisor(spec, scenario, _overrides(duration, seed), path, show, emulator=not no_emulator,
+                             on_started=lambda line: typer.echo(f"hil: {line}", err=True)).run()
     except HilError as err:
         _fail(err)
     if tty:
@@ -177,6 +178,9 @@ def up(
                f"({rate:.0f} cycles/s incl. start-up); frames {frames}", err=True)
     typer.echo(str(res.path))
     code = res.exit_code
+    if res.expected_stop:
+        typer.echo("hil: that stop is the one the scenario injects", err=True)
+        code = 0  # the scenario's limits (with --check) judge how the bench stopped
     if check and res.path.exists():
         code = max(code, _check_log(res.path, None, junit, to_stderr=True))  # stdout: the log path
     raise typer.Exit(code)
@@ -340,6 +344,29 @@ def export(
 
         _fail(unreadable(log, err) if not STATE["debug"] else err)
     typer.echo(f"hil export: {n} frames -> {out}", err=True)
+
+
+@app.command()
+def scenarios(
+    as_json: Annotated[bool, typer.Option("--json", help="name, description, joints and duration of each")] = False,
+) -> None:
+    """Every shipped scenario, with its description: what `hil up NAME` runs."""
+    from hil import config
+
+    try:
+        rows = []
+        for name in config.scenario_names():
+            cfg, _ = config.load(name)
+            rows.append({"name": name, "description": " ".join(cfg.description.split()),
+                         "joints": cfg.n_joints, "duration_s": cfg.duration_s})
+    except HilError as err:
+        _fail(err)
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    width = max(len(r["name"]) for r in rows)
+    for r in rows:
+        typer.echo(f"{r['name']:<{width}}  {r['joints']:>2} joints  {r['duration_s']:g} s  {r['description']}")
 
 
 @app.command()

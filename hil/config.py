@@ -171,9 +171,39 @@ class Limit(_Strict):
 
 class RuntimeConfig(_Strict):
     lockstep_timeout_s: Pos = 3.0  # a lockstep input missing this long is a fault
+    loss_timeout_s: Pos = 0.5  # lockstep: an input that came corrupt and not again in this is lost (stale)
     heartbeat_timeout_s: Pos = 2.0  # a node silent this long stops the bench
     busy_wait_s: NonNeg = 0.00008  # realtime: spin this long before each deadline (oversleep p99 75 us here)
     drive_timeout_s: Pos = 5.0  # --no-emulator: every drive must heartbeat within this
+
+
+class Fault(_Strict):
+    """One injected fault, from `at_cycle` (or `at_s`) on. Where each is applied: `hil.runtime.faults`."""
+
+    kind: Literal["kill", "corrupt", "babble", "encoder_stuck", "drive_error"]
+    at_cycle: int | None = Field(None, ge=0)
+    at_s: NonNeg | None = None
+    node: str | None = None  # kill: the node (servo<j>, controller, emulator, recorder); babble: the sender
+    message: str | None = None  # corrupt: a resolved control message, e.g. AccRef_J1
+    count: int = Field(1, ge=1)  # corrupt: frames, one a cycle from the start
+    probability: Annotated[float, Field(ge=0, le=1)] | None = None  # corrupt: each frame instead, seeded
+    joint: int | None = Field(None, ge=0)  # encoder_stuck, drive_error
+    duration_s: Pos = 0.05  # encoder_stuck, babble
+    error: int = Field(0x1, ge=1)  # drive_error: the ODrive error bits the drive raises (0x1: INITIALIZING)
+    frames_per_cycle: int = Field(20, ge=1)  # babble
+
+    @model_validator(mode="after")
+    def _when(self) -> "Fault":
+        if (self.at_cycle is None) == (self.at_s is None):
+            raise ValueError("faults: give one of at_cycle or at_s")
+        need = {"kill": "node", "corrupt": "message", "babble": "node", "encoder_stuck": "joint",
+                "drive_error": "joint"}[self.kind]
+        if getattr(self, need) is None:
+            raise ValueError(f"faults: {self.kind} needs {need}")
+        return self
+
+    def start_cycle(self, period_s: float) -> int:
+        return self.at_cycle if self.at_cycle is not None else int(round(self.at_s / period_s))
 
 
 class Config(_Strict):
@@ -191,10 +221,14 @@ class Config(_Strict):
     buses: BusesConfig = BusesConfig()
     runtime: RuntimeConfig = RuntimeConfig()
     limits: list[Limit] = []
+    faults: list[Fault] = []  # fault injection (the fault-<kind> scenarios)
 
     @model_validator(mode="after")
     def _consistent(self) -> "Config":
         n = len(self.joints)
+        for f in self.faults:
+            if f.joint is not None and f.joint >= n:
+                raise ValueError(f"faults: joint {f.joint}: expected 0..{n - 1}")
         names = [j.name for j in self.joints]
         if len(set(names)) != n:
             raise ValueError("joints: names must be unique")
@@ -265,6 +299,7 @@ def from_dict(data: object, source: str = "config") -> Config:
             msg = msg.removeprefix("Value error, ")
             loc, _, rest = msg.partition(": ")
             msg = rest or msg
+        msg = msg.removeprefix("expected ").removeprefix("Input should be ")  # ConfigError says "expected"
         more = f" (+{len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
         raise ConfigError(f"{source}:{loc}", msg + more, err.get("input") if
                           err["type"] != "extra_forbidden" and not isinstance(err.get("input"), dict)
@@ -288,7 +323,20 @@ def load(ref: str) -> tuple[Config, str]:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(source, f"valid YAML ({exc.__class__.__name__}: {exc})") from None
+    if isinstance(data, dict) and "extends" in data:  # a scenario on top of another one
+        base = data.pop("extends")
+        if base not in scenario_names():
+            raise ConfigError(f"{source}:extends", f"one of {', '.join(scenario_names())}", base)
+        data = _merged(yaml.safe_load((resources.files("hil") / "scenarios" / f"{base}.yaml").read_text()), data)
     return from_dict(data, source), text
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """`over` on top of `base`: mappings merge key by key, anything else is replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def urdf_path(cfg: Config) -> Path:

@@ -67,3 +67,24 @@ def test_joint_count_comes_from_config():
     with pytest.raises(ConfigError) as e:
         load_model(config.urdf_path(cfg), [j.name for j in cfg.joints])
     assert e.value.key_path == "joints"
+
+
+def test_error_says_expected_once(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("name: bad\ntrajectory: {kind: joint_ptp, points: [[0, 0]]}\n")
+    with pytest.raises(ConfigError) as e:
+        config.load(str(p))
+    assert str(e.value).endswith("trajectory.points[0]: expected 3 joint values")
+
+
+def test_hil_scenarios_lists_every_shipped_scenario_with_its_description():
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "scenarios", "--json"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)
+    assert [x["name"] for x in rows] == config.scenario_names()
+    assert all(x["description"] for x in rows)

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -50,22 +51,26 @@ def _node_pid(sup: int, role: str, joint: int | None = None) -> int | None:
 
 
 def kill_run(out: Path, role: str, joint: int | None = None) -> tuple[int, float, str, Path]:
-    """A realtime fig15 run with `role` killed (SIGKILL) a second into its cycles."""
-    b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "6", "--out", str(out)))
+    """A realtime fig15 run with `role` killed (SIGKILL) half a second into its cycles."""
+    b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "8", "--out", str(out)))
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(iter(b.p.stderr.readline, "")), daemon=True)
+    reader.start()
     try:
-        deadline = time.monotonic() + 60
-        while _node_pid(b.p.pid, "controller") is None:  # started last: the cycles are on
-            assert b.p.poll() is None and time.monotonic() < deadline, "the bench did not start"
-            time.sleep(0.05)
-        time.sleep(1.0)
-        victim = _node_pid(b.p.pid, role, joint)
-        os.kill(victim, signal.SIGKILL)
+        deadline = time.monotonic() + 90
+        while not any("nodes up, running" in line for line in err):  # the cycles are on
+            assert b.p.poll() is None and time.monotonic() < deadline, "".join(err)
+            time.sleep(0.02)
+        time.sleep(0.5)
+        os.kill(_node_pid(b.p.pid, role, joint), signal.SIGKILL)
         t_kill = time.monotonic()
-        r = b.wait(timeout=60)
+        b.p.wait(timeout=60)
         exit_s = time.monotonic() - t_kill
+        reader.join(timeout=10)
+        stdout = b.p.stdout.read()
     finally:
         b.kill()
-    return r.returncode, exit_s, r.stderr, Path(r.stdout.strip().splitlines()[-1])
+    return b.p.returncode, exit_s, "".join(err), Path(stdout.strip().splitlines()[-1])
 
 
 def inspect(path: Path) -> dict:

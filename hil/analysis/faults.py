@@ -38,11 +38,46 @@ def _sent_by(view, node: str, nodes: list[int]) -> list[tuple[str, str]]:
 
 
 def fault_figures(view) -> dict | None:
-    """The `faults` section, for a run that stopped on a fault (a `stop` event naming the node)."""
+    """The `faults` section: how a run stopped on a fault (a `stop` event naming the node), and
+    each drive that reported an error (`drive_error`); None when there was neither."""
+    out = _stop_figures(view, _node_ids(view), view.joints) or {}
+    errors = _drive_errors(view, _node_ids(view), view.joints)
+    if errors:
+        out["drive_error"] = errors
+    return out or None
+
+
+def _drive_errors(view, nodes: list[int], names: list[str]) -> dict:
+    """Per joint whose drive reported an error: the error bits, how long until its heartbeat
+    showed IDLE (ms), and the non-zero torque setpoints sent to it after the error was seen
+    (two periods on: a frame may be in flight). None of those should there be."""
+    out = {}
+    margin = int(2 * view.period * 1e9)
+    for name, node in zip(names, nodes):
+        hb = view.decoded("drive", f"Axis{node}_Heartbeat")
+        if hb is None:
+            continue
+        fr, sig = hb
+        err = np.asarray(sig["Axis_Error"]).astype(np.int64)
+        if not (err != 0).any():
+            continue
+        i = int(np.argmax(err != 0))
+        t_err = int(fr.t[i])
+        idle = (np.asarray(sig["Axis_State"]) == AxisState.IDLE) & (fr.t >= t_err)
+        tq = view.decoded("drive", f"Axis{node}_Set_Input_Torque")
+        after = 0
+        if tq is not None:
+            tfr, tsig = tq
+            after = int(np.sum((tfr.t > t_err + margin) & (np.asarray(tsig["Input_Torque"]) != 0)))
+        out[name] = {"error": int(err[i]), "idle_ms": round((int(fr.t[idle].min()) - t_err) / 1e6, 3)
+                     if idle.any() else None, "torque_frames_after": after}
+    return out
+
+
+def _stop_figures(view, nodes: list[int], names: list[str]) -> dict | None:
     stop = next((e for e in reversed(view.log.events) if e.get("event") == "stop" and e.get("fault_node")), None)
     if stop is None or "t_detect_ns" not in stop:
         return None
-    nodes, names = _node_ids(view), view.joints
     t_detect = int(stop["t_detect_ns"])
     onset = None
     for bus, name in _sent_by(view, stop["fault_node"], nodes):

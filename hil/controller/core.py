@@ -106,7 +106,7 @@ class ControllerCore:
         if self.done:
             return
         if not self.started:
-            if now - self.t_hb >= HEARTBEAT_S:
+            if now >= self.t_hb + HEARTBEAT_S:
                 self.t_hb = now
                 self._heartbeat(0)
             return
@@ -116,7 +116,7 @@ class ControllerCore:
             want = (self.k + 1) & 0xFF
             if all(c == want for c in self.counter):
                 self._step(self.k + 1, now)
-            elif now - self.t_wait > self.cfg.runtime.lockstep_timeout_s:
+            elif now >= self.t_wait + self.cfg.runtime.lockstep_timeout_s:
                 late = [j for j in range(self.n) if self.counter[j] != want]
                 raise NodeFault(self.name, self.k + 1, f"no JointState({self.k + 1}) from joints {late} "
                                 "(lockstep timeout)")
@@ -124,7 +124,7 @@ class ControllerCore:
         if self.cutoff is None:
             if max(self.kj) > self.k:  # a new cycle: gather it for at most T/2
                 self.target, self.cutoff = max(self.kj), now + 0.5 * self.T
-            elif now - self.t_wait > STALL_S:
+            elif now >= self.t_wait + STALL_S:
                 raise NodeFault(self.name, self.k, "JointState frames stopped arriving")
         if self.cutoff is not None and (min(self.kj) >= self.target or now >= self.cutoff):
             self.stale += sum(kj < self.target for kj in self.kj)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from hil.controller.core import ControllerCore
 from hil.runtime.lifecycle import Node, drain, is_fresh
+from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 
 POLL_S = 0.01  # a stop signal is seen within this
@@ -19,18 +20,13 @@ class ControllerNode(Node):
 
     def configure(self) -> None:
         self.core = ControllerCore(self.spec)
+        self.plan = FaultPlan(self.spec, self.name)
         self.bus = self.spec.open("control", self.core.subscriptions["control"])
         self._buses.append(self.bus)
 
     def _poll(self) -> None:
-        core = self.core
-        core.poll(self.clock.now())
-        self.cycle = max(core.k, 0)
-        for _, msg in core.take():
-            self.bus.send(msg)
-        for name, fields in core.events:
-            self.status.event(name, **fields)
-        core.events.clear()
+        self.core.poll(self.clock.now())
+        self.flush(self.core, {"control": self.bus}, self.plan)
 
     def _recv(self, limit: float):
         wake = self.core.next_wakeup()

@@ -375,6 +375,11 @@ class Axis:
         self.disarm_reason |= int(error)
         self.torque_target = self.torque_estimate = 0.0
 
+    def report_error(self, error: int) -> None:
+        """The drive raises `error` (bits of ODriveError) and disarms, as on a real fault;
+        the next `tick` reports the change."""
+        self._fault(error)
+
     def _fault(self, error: int) -> float:
         self._disarm(error)
         self._changed = True

@@ -76,6 +76,13 @@ class EmulatorCore:
         self.checkpoint = -1
         self.at_checkpoint = self.waiting_recorder = False
         self.late = self.skipped = 0
+        # injected faults of the drives (`faults:`): a stuck encoder, a drive that reports an error
+        T = cfg.period_s
+        self.stuck = [(f.joint, f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)))
+                      for f in cfg.faults if f.kind == "encoder_stuck"]
+        self.drive_errors = sorted(((f.joint, f.start_cycle(T), f.error) for f in cfg.faults
+                                    if f.kind == "drive_error"), key=lambda e: e[1])
+        self._held: dict[int, tuple[float, float]] = {}
         self.frames: list[tuple[str, can.Message]] = []
         self.events: list[tuple[str, dict]] = []
 
@@ -132,14 +139,24 @@ class EmulatorCore:
         s = self.plant.sample()
         dc = self.dc
         for j, axis in enumerate(self.axes):
-            self.frames.append(("drive", dc.encoder_estimates(axis.node_id, float(s.pos_rev[j]),
-                                                             float(s.vel_rev_s[j]))))
+            pos, vel = float(s.pos_rev[j]), float(s.vel_rev_s[j])
+            if self.stuck:
+                pos, vel = self._stuck(j, k, pos, vel)
+            self.frames.append(("drive", dc.encoder_estimates(axis.node_id, pos, vel)))
         if k % self.hb_cycles == 0:
             for a in self.axes:
                 self._heartbeat(a)
         self.sampled = True
         self._sample = s
         return s
+
+    def _stuck(self, j: int, k: int, pos: float, vel: float) -> tuple[float, float]:
+        """An encoder stuck (`encoder_stuck` fault): its estimate frozen at the window's start."""
+        for joint, start, end in self.stuck:
+            if joint == j and start <= k < end:
+                return self._held.setdefault(j, (pos, vel))
+        self._held.pop(j, None)
+        return pos, vel
 
     def send_truth(self) -> None:
         """Sim-only ground truth of the last period and the axes that applied torque over it."""
@@ -162,6 +179,9 @@ class EmulatorCore:
         frames never depend on how fast the machine is."""
         self.truth = (self.k, self._sample, self._integrate())
         t = self.k * self.cfg.period_s if now is None else now
+        while self.drive_errors and self.drive_errors[0][1] <= self.k:
+            j, _, error = self.drive_errors.pop(0)
+            self.axes[j].report_error(error)
         for a in self.axes:
             if a.tick(t):
                 self._axis_changed(a)
@@ -208,7 +228,7 @@ class EmulatorCore:
     # ------------------------------------------------------------- scheduling
     def serve(self, now: float) -> None:
         """Outside the cycles (bring-up, after the last one): heartbeats on the clock."""
-        if now - self.t_hb >= self.cfg.emulator.heartbeat_period_s:
+        if now >= self.t_hb + self.cfg.emulator.heartbeat_period_s:
             self.t_hb = now
             for a in self.axes:
                 self._heartbeat(a)
@@ -231,7 +251,7 @@ class EmulatorCore:
         if self.free_run and not self.lockstep:  # a drive streams from power-on
             self.events.append(("streaming_unarmed", {"axes": off}))
             return True
-        if now - self.t_start > self.cfg.runtime.lockstep_timeout_s * 10:
+        if now >= self.t_start + self.cfg.runtime.lockstep_timeout_s * 10:
             raise self._fault(f"axes {off} were never put into closed-loop torque control")
         return False
 
@@ -259,7 +279,7 @@ class EmulatorCore:
                 self.send_truth()
                 self.t_wait = now
             if not self.torques_in():
-                if now - self.t_wait > timeout:
+                if now >= self.t_wait + timeout:
                     missing = [a.node_id for a in self.axes if a.torque_enabled and not a.torque_seen]
                     raise self._fault(f"no torque from axes {missing} (lockstep timeout)")
                 return
@@ -278,7 +298,7 @@ class EmulatorCore:
             return True
         self.at_checkpoint = False
         self.waiting_recorder = self.recorder_cycle is not None and self.k - self.recorder_cycle > self.flow_window
-        if self.waiting_recorder and now - self.t_wait > self.cfg.runtime.lockstep_timeout_s:
+        if self.waiting_recorder and now >= self.t_wait + self.cfg.runtime.lockstep_timeout_s:
             raise self._fault(f"recorder stalled at cycle {self.recorder_cycle}")
         return self.waiting_recorder
 

@@ -16,6 +16,7 @@ import time
 from hil.emulator.core import EmulatorCore
 from hil.runtime.lifecycle import Node, drain
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
+from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 
 RECORDER_WINDOW = 400  # lockstep: cycles the emulator may run ahead of the recorder
@@ -36,19 +37,14 @@ class EmulatorNode(Node):
     def configure(self) -> None:
         self.core = EmulatorCore(self.spec, self.free_run)
         self.core.flow_window = RECORDER_WINDOW
+        self.plan = FaultPlan(self.spec, self.name)
         if self.forever:
             self.core.n = 2 ** 62
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
         self._buses += list(self.bus.values())
 
     def _flush(self) -> None:
-        core = self.core
-        for bus, msg in core.take():
-            self.bus[bus].send(msg)
-        for name, fields in core.events:
-            self.status.event(name, **fields)
-        core.events.clear()
-        self.cycle = core.k
+        self.flush(self.core, self.bus, self.plan)
 
     def _feed_drive(self, msg) -> None:
         self.core.on_frame("drive", msg)

@@ -113,7 +113,7 @@ class Plant:
 
         The per-joint terms are computed on Python floats and only Pinocchio gets arrays: for
         a handful of joints one numpy call costs more than its arithmetic, and this runs in
-        the emulator's critical path every period (measured side by side: 101 -> 34 us a period)."""
+        the emulator's critical path every period (benchmarks/README.md has the figures)."""
         m, d = self.model, self.data
         dt = self.T / self.substeps
         cmd = np.where(enabled, motor_cmd, 0.0)

@@ -48,7 +48,7 @@ class RecorderCore:
     def poll(self, now: float) -> list[tuple[str, can.Message]]:
         """Its NodeStatus when due. The caller records it as sent: a socket does not receive
         its own frames, and the log holds every frame on the bus (as candump beside it sees)."""
-        if now - self.t_status < STATUS_S:
+        if now < self.t_status + STATUS_S:
             return []
         self.t_status = now
         self.status_counter += 1

@@ -87,6 +87,7 @@ class BusStats:
     frames: int = 0
     corrupt: int = 0
     unknown: int = 0
+    requests: int = 0  # RTR (or empty) requests for a drive's message: no payload to decode
     kernel_dropped: int = 0
     unrecorded_at_stop: int = 0  # still queued when the final drain ended (a lagging recorder)
 
@@ -171,8 +172,11 @@ class MCAPRecorder(can.Listener):
         try:
             lay = self.codecs[bus_name].check(frame_id, data)
         except DecodeError as exc:
+            codec = self.codecs[bus_name]
             if "unknown frame id" in str(exc):
                 st.unknown += 1
+            elif not data and getattr(codec, "request_of", None) and codec.request_of(frame_id, data):
+                st.requests += 1
             else:
                 st.corrupt += 1
             return

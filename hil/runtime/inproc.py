@@ -29,6 +29,7 @@ from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
 from hil.errors import HilError, NodeFault
 from hil.recorder.core import RecorderCore
+from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
 from hil.runtime.supervisor import RunResult
@@ -51,6 +52,9 @@ class InprocEngine:
         self.servos = [ServoCore(spec, j) for j in range(spec.cfg.n_joints)]
         self.controller = ControllerCore(spec)
         self.cores = [self.emulator, *self.servos, self.controller]  # the processes engine's start order
+        if any(f.kind == "kill" for f in spec.cfg.faults):
+            raise HilError("a kill fault needs --engine processes: one process a node, to kill")
+        self.plans = {c.name: FaultPlan(spec, c.name) for c in self.cores}
         self.routes: dict[tuple[str, int], list] = {}
         for core in self.cores:
             for bus, ids in core.subscriptions.items():
@@ -70,6 +74,9 @@ class InprocEngine:
 
     def _collect(self, core) -> None:
         out = core.take()
+        plan = self.plans[core.name]
+        if plan.active:
+            out = plan.outgoing(out, core.k)
         if out:
             self.queue.extend(out)
         if core.events:

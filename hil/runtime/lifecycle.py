@@ -29,7 +29,7 @@ class Clock:
 
     A Clock is its process's timebase: it asks for 1 us timer slack, so a sleep (or a
     select timeout) ends when asked and not up to the default 50 us later, which lets the
-    busy-wait tail before a deadline be short (measured: oversleep p50 96 -> 43 us here)."""
+    busy-wait tail before a deadline be short (benchmarks/README.md has the figures)."""
 
     def __init__(self) -> None:
         try:
@@ -154,6 +154,19 @@ class Node:
 
     def fault(self, reason: str) -> NodeFault:
         return NodeFault(self.name, self.cycle, reason)
+
+    def flush(self, core, buses: dict[str, can.BusABC], plan=None) -> None:
+        """Send what the core has to send (through the run's injected faults, `plan`), and
+        report its events."""
+        frames = core.take()
+        if plan is not None and plan.active:
+            frames = plan.outgoing(frames, core.k)
+        for bus, msg in frames:
+            buses[bus].send(msg)
+        for name, fields in core.events:
+            self.status.event(name, **fields)
+        core.events.clear()
+        self.cycle = max(core.k, 0)
 
     def shutdown(self) -> None:
         if self._shut:

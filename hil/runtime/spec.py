@@ -51,9 +51,16 @@ class BenchSpec:
             m.frame_id for m in self.control.db.messages
             if "emulator" in m.senders or m.name == f"NodeStatus_{codec.NODE_EMULATOR}"}}
         errors, opened = [], {}
-        for name, rb in self.buses.items():  # every bus, so one message names every fix
+        for name, rb in self.buses.items():  # claimed in one fixed order: of two benches, one wins
             try:
                 busmod.claim(rb)
+            except BusError as err:
+                errors.append(str(err))
+                for other in self.buses.values():  # holding none, it can block no one
+                    busmod.release(other)
+                break
+        for name in self.buses if not errors else ():  # every bus, so one message names every fix
+            try:
                 opened[name] = self.open(name)
             except BusError as err:
                 errors.append(str(err))

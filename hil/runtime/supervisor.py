@@ -61,6 +61,7 @@ class RunResult:
     wall_s: float
     events: list[dict]
     stats: dict
+    expected_stop: bool = False  # stopped by the fault the scenario injects (a `kill` fault)
 
     @property
     def exit_code(self) -> int:
@@ -95,9 +96,11 @@ def node_argv(role: str, ref: str, spec: BenchSpec, overrides: list[str], joint:
 
 class Supervisor:
     def __init__(self, spec: BenchSpec, ref: str, overrides: list[str], path: Path,
-                 on_status: Callable[[dict], None] | None = None, emulator: bool = True):
+                 on_status: Callable[[dict], None] | None = None, emulator: bool = True,
+                 on_started: Callable[[str], None] | None = None):
         self.spec, self.ref, self.overrides, self.path = spec, ref, overrides, path
         self.on_status = on_status or (lambda _s: None)
+        self.on_started = on_started or (lambda _s: None)
         self.emulator = emulator
         self.procs: list[Proc] = []
         self.sel = selectors.DefaultSelector()
@@ -105,6 +108,7 @@ class Supervisor:
         self.reason = ""
         self._stop_requested = False
         self.fault_proc: Proc | None = None
+        self.killed: set[str] = set()
         self.drive_tx = None
 
     # -------------------------------------------------------------- processes
@@ -300,18 +304,31 @@ class Supervisor:
                 order.append(("emulator", "emulator", None))
             order += [(f"servo{j}", "servo", j) for j in range(cfg.n_joints)]
             order.append(("controller", "controller", None))
-            for name, role, joint in order:
-                self._wait_ready(self._spawn(name, role, joint))
-                if name == "recorder" and not self.emulator:
-                    self.wait_for_drives()
+            try:
+                for name, role, joint in order:
+                    self._wait_ready(self._spawn(name, role, joint))
+                    if name == "recorder" and not self.emulator:
+                        self.wait_for_drives()
+            except HilError as err:
+                if self.fault_proc is None:
+                    raise
+                self.reason = str(err)  # a node died while starting: the same safe stop
+                return self._stopped(n, t_start, 0)
             self._forward({"event": "bench_started", "node": "supervisor", "mode":
                            "lockstep" if self.spec.lockstep else "realtime", "cycles": n})
+            self.on_started(f"all {len(self.procs)} nodes up, running")
             workers = self._role("servo") + self._role("controller")
             emu = next(iter(self._role("emulator")), None)
             rate_t, rate_c = time.monotonic(), 0
+            t_run = time.monotonic()
+            kills = [f for f in cfg.faults if f.kind == "kill"]
             while True:
-                self._pump(0.05)
+                self._pump(0.01 if kills else 0.05)
                 done = emu.cycle if emu is not None and not self.spec.lockstep else min(p.cycle for p in workers)
+                for f in [f for f in kills if (time.monotonic() - t_run >= f.at_s if f.at_s is not None
+                                               else done >= f.at_cycle)]:
+                    kills.remove(f)
+                    self._kill(f.node)
                 why = self._check(done)
                 if why:
                     self.reason = why
@@ -335,22 +352,37 @@ class Supervisor:
                 if now - rate_t >= 0.5:
                     rate, rate_t, rate_c = (cyc - rate_c) / (now - rate_t), now, cyc
                     self.on_status(self._status_line(cyc, n, rate))
-            self._safe_stop(self.reason)
-            if not ok:
-                self._forward({"event": "bench_fault" if self.reason != "interrupted (Ctrl-C)" else
-                               "bench_interrupted", "node": "supervisor", "message": self.reason})
-            else:
-                self._forward({"event": "bench_complete", "node": "supervisor", "cycles": n})
+            return self._stopped(n, t_start, done, ok)
         finally:
             self._stop_nodes()
             for s, h in old.items():
                 signal.signal(s, h)
+
+    def _stopped(self, n: int, t_start: float, done: int, ok: bool = False) -> RunResult:
+        """The end of a run, however it ended: the safe stop, the nodes stopped, the result."""
+        self._safe_stop(self.reason)
+        if not ok:
+            self._forward({"event": "bench_fault" if self.reason != "interrupted (Ctrl-C)" else
+                           "bench_interrupted", "node": "supervisor", "message": self.reason})
+        else:
+            self._forward({"event": "bench_complete", "node": "supervisor", "cycles": n})
+        self._stop_nodes()
         rec = self._recorder()
         if rec is not None and rec.finalized is None and ok:
             ok, self.reason = False, "the recorder did not confirm a finalized log"
         return RunResult(self.path, ok, self.reason, n if ok else done, n,
                          time.monotonic() - t_start, self.events,
-                         (rec.finalized or {}) if rec else {})
+                         (rec.finalized or {}) if rec else {},
+                         expected_stop=self.fault_proc is not None and self.fault_proc.name in self.killed)
+
+    def _kill(self, node: str) -> None:
+        """A `kill` fault: SIGKILL to the node, as a crash would end it."""
+        p = next((p for p in self.procs if p.name == node), None)
+        if p is None:
+            raise HilError(f"faults: kill: no node {node!r} in this bench")
+        self.killed.add(node)
+        self._forward({"event": "fault_injected", "node": "supervisor", "kind": "kill", "target": node})
+        self._signal(p, signal.SIGKILL)
 
     def _stop_nodes(self) -> None:
         """The controller and every servo at once (each servo holds on its own DOB loop for

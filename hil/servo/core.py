@@ -64,6 +64,9 @@ class ServoCore:
         self.bringup_timeout = sc.bringup_timeout_s
         self.stop_hold_s = sc.stop_hold_s
         self.stop_at: float | None = None  # a controlled stop ends then
+        self.loss_timeout = spec.cfg.runtime.loss_timeout_s
+        self.acc_corrupt = False  # an AccRef came corrupt while this cycle's was awaited
+        self.t_lost: float | None = None  # lockstep: since then the awaited AccRef may be lost
         self.input_timeout = spec.cfg.runtime.lockstep_timeout_s if self.lockstep else sc.encoder_timeout_s
         self.s = ServoState()
         self.bringup = Bringup()
@@ -110,6 +113,7 @@ class ServoCore:
                 _, sig = self.cc.decode(fid, msg.data)
             except DecodeError:
                 self.corrupt += 1  # counted, never applied
+                self.acc_corrupt = True
                 return
             self.acc_ref = (int(sig["Counter"]), float(sig["AccRef"]), bool(sig["Hold"]), msg.timestamp)
         elif fid == self.id_ctl:
@@ -149,6 +153,8 @@ class ServoCore:
             return None
         if self.stop_at is not None:
             return self.stop_at
+        if self.t_lost is not None:
+            return self.t_lost + self.loss_timeout
         if self.stage is Stage.BRINGUP:
             return self.t_poll + 0.01  # the bring-up's own timeouts need polls without frames
         return None if self.t_wait is None else self.t_wait + self._timeout()
@@ -162,7 +168,7 @@ class ServoCore:
         if self.t_wait is None:
             self.t_wait = now
         if self.stage is Stage.WAIT_CONTROLLER:
-            if now - self.t_wait > self._timeout():
+            if now >= self.t_wait + self._timeout():
                 raise self._fault("no heartbeat from the controller")
             return
         if self.stage is Stage.BRINGUP:
@@ -183,7 +189,7 @@ class ServoCore:
         self._drive(cmds)
         if self.bringup.phase is Phase.FAULT:
             raise self._fault(f"drive node {self.node} not driven: {self.bringup.reason}")
-        if self.bringup.phase is Phase.WAIT_HEARTBEAT and now - self.t_wait > 10 * self.bringup_timeout:
+        if self.bringup.phase is Phase.WAIT_HEARTBEAT and now >= self.t_wait + 10 * self.bringup_timeout:
             raise self._fault(f"no heartbeat from drive node {self.node}")
         if self.bringup.phase is Phase.RUNNING:
             self.events.append(("axis_running", {"axis": self.node}))
@@ -198,12 +204,12 @@ class ServoCore:
                 self.stage = Stage.DONE
                 return
             if not self.enc:
-                if now - self.t_wait > self.input_timeout:
+                if now >= self.t_wait + self.input_timeout:
                     raise self._fault(f"encoder estimate of drive node {self.node} missing")
                 return
             if self.lockstep:
-                if self.k > 0 and not self.acc_ref_in() and self.stop_at is None:
-                    if now - self.t_wait > self.input_timeout:
+                if self.k > 0 and not self.acc_ref_in() and self.stop_at is None and not self._lost(now):
+                    if now >= self.t_wait + self.input_timeout:
                         raise self._fault(f"no AccRef for cycle {self.k - 1} (lockstep timeout)")
                     return
                 enc = self.enc.pop(0)
@@ -216,6 +222,14 @@ class ServoCore:
                 self.corrupt += 1  # the cycle waits for the next sample
                 continue
             self._step(enc, sig, now)
+
+    def _lost(self, now: float) -> bool:
+        """Lockstep: the awaited AccRef came corrupt and, `runtime.loss_timeout_s` on, not
+        again: it is lost, and this cycle runs stale. (A corrupt frame of someone else's, a
+        cross-talking bench's, is followed by the genuine one well within that.)"""
+        if self.acc_corrupt and self.t_lost is None:
+            self.t_lost = now
+        return self.t_lost is not None and now >= self.t_lost + self.loss_timeout
 
     def _freshest(self) -> can.Message:
         """Realtime: only the newest sample is acted on. Older ones (a stall held us up) still
@@ -262,6 +276,7 @@ class ServoCore:
                 servo_node(self.j), NodeRole.SERVO, NodeState.HOLD if out.holding else NodeState.RUN,
                 k, 0, self.stale, self.status_counter)))
         self.t_enc_prev = enc.timestamp
+        self.acc_corrupt, self.t_lost = False, None
         self.k = k + 1
         if self.k >= self.n:
             self.stage = Stage.DONE

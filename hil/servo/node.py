@@ -9,6 +9,7 @@ core's.
 from __future__ import annotations
 
 from hil.runtime.lifecycle import Node, drain, is_fresh
+from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 from hil.servo.core import ServoCore, Stage
 
@@ -21,6 +22,7 @@ class ServoNode(Node):
         super().__init__(**kw)
         self.spec = spec
         self.core = ServoCore(spec, joint)
+        self.plan = FaultPlan(spec, self.name)
 
     def configure(self) -> None:
         subs = self.core.subscriptions
@@ -28,15 +30,10 @@ class ServoNode(Node):
         self._buses += list(self.bus.values())
 
     def _flush(self) -> None:
-        for bus, msg in self.core.take():
-            self.bus[bus].send(msg)
-        for name, fields in self.core.events:
-            self.status.event(name, **fields)
-        self.core.events.clear()
+        self.flush(self.core, self.bus, self.plan)
 
     def _poll(self) -> None:
         self.core.poll(self.clock.now())
-        self.cycle = self.core.k
         self._flush()
 
     def _feed(self, bus: str, msg) -> None:

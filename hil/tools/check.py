@@ -273,6 +273,10 @@ def integrity_results(report: dict) -> list[CheckResult]:
     except (TypeError, ValueError):
         expected = None
     cycles = report.get("cycles")
+    faults = report.get("faults") or {}
+    injected = {e.get("target") for e in report.get("events", []) if e.get("event") == "fault_injected"}
+    if faults.get("node") in injected:  # stopped by the fault its scenario injects: the limits judge it
+        expected = None
     if expected is not None and isinstance(cycles, int) and cycles < expected:
         out.append(CheckResult("cycles", "cycles", ">=", float(expected), float(cycles), False,
                                f"the log holds {cycles} of the scenario's {expected} cycles"))

@@ -1,0 +1,58 @@
+"""Fault injection (`faults:` in the config), the part applied to what a node sends. Pure:
+frames and the sender's cycle in, frames out; both engines run it on every node's outbox.
+
+- corrupt: `count` frames of `message` (or each with `probability`, seeded) get their first
+  byte inverted, so their E2E CRC fails: a receiver must count them and never apply them;
+- babble: the node floods `frames_per_cycle` frames of the highest-priority 11-bit ID,
+  which no DBC message has, for `duration_s`: the bus load shows it, receivers filter it.
+
+The other kinds act elsewhere: kill in the supervisor, encoder_stuck and drive_error in the
+emulated drives (`hil.emulator.core`).
+"""
+
+from __future__ import annotations
+
+import random
+import zlib
+
+import can
+
+from hil.runtime.spec import BenchSpec
+
+BABBLE_ID = 0x000  # wins every arbitration on the bus
+BABBLE_DATA = bytes([0xAA] * 8)
+
+
+class FaultPlan:
+    def __init__(self, spec: BenchSpec, node: str):
+        cfg, T = spec.cfg, spec.cfg.period_s
+        self.corrupt: dict[int, list] = {}  # frame id -> [fault, start cycle, frames left]
+        for f in cfg.faults:
+            if f.kind == "corrupt":
+                fid = spec.control.message(f.message).frame_id
+                self.corrupt.setdefault(fid, []).append([f, f.start_cycle(T), f.count])
+        self.babble = [(f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)), f.frames_per_cycle)
+                       for f in cfg.faults if f.kind == "babble" and f.node == node]
+        self.rng = random.Random(cfg.seed * 1_000_003 + zlib.crc32(node.encode()))
+        self._babbled = -1
+        self.active = bool(self.corrupt or self.babble)
+
+    def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int) -> list[tuple[str, can.Message]]:
+        """What goes on the bus instead of `frames`, sent at the sender's `cycle`."""
+        if self.corrupt:
+            for _, msg in frames:
+                for entry in self.corrupt.get(msg.arbitration_id, ()):
+                    f, start, left = entry
+                    if cycle < start or left <= 0:
+                        continue
+                    if f.probability is None or self.rng.random() < f.probability:
+                        msg.data[0] ^= 0xFF
+                        if f.probability is None:
+                            entry[2] -= 1
+        for start, end, n in self.babble:
+            if start <= cycle < end and cycle != self._babbled:
+                self._babbled = cycle
+                frames = frames + [("control", can.Message(arbitration_id=BABBLE_ID, is_extended_id=False,
+                                                           is_fd=True, bitrate_switch=True, data=BABBLE_DATA,
+                                                           check=False)) for _ in range(n)]
+        return frames
