@@ -5,7 +5,8 @@
 
 For each repeat, alternating so both see the same machine load:
 - `--engine inproc` on paper-fig15 (3 joints) and on dual-arm12 (12 joints), recorder on,
-  timed around `InprocEngine.run()` (cycles / wall seconds);
+  its cycles timed from the first sample to the last (set-up not counted, as for the
+  processes' rate);
 - `--engine processes --lockstep` on paper-fig15, its rate from the log's SimTick times
   (start-up not counted), in a private network namespace where `unshare -n` works.
 
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -29,6 +29,8 @@ from pathlib import Path
 
 import can
 import numpy as np
+
+import netns
 
 from hil import config
 from hil.runtime.inproc import InprocEngine
@@ -45,12 +47,10 @@ def spec_of(scenario: str, duration: float) -> BenchSpec:
 
 def inproc_rate(scenario: str, duration: float, out: Path) -> float:
     eng = InprocEngine(spec_of(scenario, duration), out / f"{scenario}-inproc.mcap")
-    t = time.perf_counter()
     res = eng.run()
-    wall = time.perf_counter() - t
     if not res.ok:
         raise SystemExit(f"inproc {scenario}: {res.reason}")
-    return res.expected_cycles / wall
+    return res.expected_cycles / eng.loop_s  # the cycles, as the processes' rate (no start-up)
 
 
 def processes_rate(duration: float, out: Path) -> float:
@@ -181,10 +181,8 @@ def main() -> None:
     ap.add_argument("--no-processes", action="store_true", help="skip the multi-process lockstep runs")
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    if not a.no_processes and not a.in_netns and os.geteuid() == 0 and subprocess.run(
-            ["unshare", "-n", "true"], capture_output=True).returncode == 0:
-        os.execvp("unshare", ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"',
-                              sys.executable, *sys.argv, "--in-netns"])
+    if not a.no_processes:
+        netns.enter()
     runs: dict[str, list[float]] = defaultdict(list)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)

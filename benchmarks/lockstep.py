@@ -29,6 +29,8 @@ import time
 
 import can
 
+import netns
+
 N_JOINTS = 3
 CONTROL = ("239.74.163.60", 43160)
 DRIVE = ("239.74.163.61", 43161)
@@ -174,10 +176,7 @@ def main() -> None:
     ap.add_argument("--rt", action="store_true", help="bench with --rt, bare chain with the same scheduling")
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    if not a.in_netns and os.geteuid() == 0 and subprocess.run(
-            ["unshare", "-n", "true"], capture_output=True).returncode == 0:
-        os.execvp("unshare", ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"',
-                              sys.executable, *sys.argv, "--in-netns"])
+    netns.enter()
     cycles = int(a.duration * 1000)
     bench, bare = [], []
     with tempfile.TemporaryDirectory() as tmp:

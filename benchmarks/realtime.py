@@ -21,13 +21,14 @@ from pathlib import Path
 import argparse
 import json
 import multiprocessing as mp
-import os
 import shutil
 import subprocess
 import tempfile
 import time
 
 import numpy as np
+
+import netns
 
 T = 0.001
 
@@ -111,10 +112,7 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the run's MCAP in DIR")
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    if not a.in_netns and os.geteuid() == 0 and subprocess.run(
-            ["unshare", "-n", "true"], capture_output=True).returncode == 0:
-        os.execvp("unshare", ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"',
-                              sys.executable, *sys.argv, "--in-netns"])
+    netns.enter()
     from hil import config
 
     busy = config.RuntimeConfig().busy_wait_s

@@ -111,8 +111,7 @@ def servo_step(p: ServoParams, s: ServoState, x: ServoInputs) -> tuple[ServoStat
         i_q = math.copysign(i_max, i_q)
     dob = dob_update(dp, s.dob, i_q, x.q_dot)  # fed the applied (clamped) current
 
-    s2 = replace(s, dob=dob, cycle=s.cycle + 1, acc_ref=acc_ref, acc_ref_age=age,
-                 holding=holding, q_hold=q_hold, i_q=i_q)
+    s2 = ServoState(dob, s.cycle + 1, acc_ref, age, holding, q_hold, i_q)  # every field: no replace()
     return s2, ServoOutputs(i_q, p.K_tn * i_q, tau_hat, used, saturated, stale, holding)
 
 

@@ -132,7 +132,7 @@ def test_windup_would_occur_if_the_dob_saw_the_unclamped_current():
     drives its estimate far away from the true disturbance."""
     p = params(tau_max=40.0)
     tau_d, n = 30.0, 600
-    s, q, qd = DobState(), 0.0, 0.0
+    s, qd = DobState(), 0.0
     for _ in range(n):
         tau_hat = dob_estimate(p.dob, s, qd)
         i_req = (J_N * 1000.0 + tau_hat) / K_TN

@@ -71,6 +71,7 @@ class EmulatorCore:
         self.t_wait = 0.0
         self.truth: tuple[int, Sample, int] | None = None  # ground truth of the last period
         self.latched: list[can.Message] = []  # lockstep: commands held for the next period
+        self.pending: set[int] = set()  # axes in torque control whose torque for this cycle is not in
         self.recorder_cycle: int | None = None
         self.flow_window: int | None = None  # lockstep: cycles the recorder may trail (None: unbounded)
         self.checkpoint = -1
@@ -120,7 +121,10 @@ class EmulatorCore:
             _, sig = self.dc.decode(msg.arbitration_id, msg.data)
         except Exception:
             return  # a malformed command is ignored, as a drive would
-        if axis.handle(lay.base, sig):
+        changed = axis.handle(lay.base, sig)
+        if axis.torque_seen or not axis.torque_enabled:
+            self.pending.discard(axis.node_id)  # answered, or no longer in torque control
+        if changed:
             self._axis_changed(axis)
 
     def _axis_changed(self, axis: Axis) -> None:
@@ -136,6 +140,7 @@ class EmulatorCore:
         k = self.k
         for a in self.axes:
             a.torque_seen = False
+        self.pending = {a.node_id for a in self.axes if a.torque_enabled}  # the torques cycle k awaits
         s = self.plant.sample()
         dc = self.dc
         for j, axis in enumerate(self.axes):
@@ -171,7 +176,7 @@ class EmulatorCore:
         self.frames.append(("control", cc.encode("SimTick", {"Cycle": k, "Applied": applied}, c)))
 
     def torques_in(self) -> bool:
-        return all(a.torque_seen for a in self.axes if a.torque_enabled)
+        return not self.pending
 
     def step_plant(self, now: float | None = None) -> None:
         """Period k with the axes' setpoints; then on to k+1. The drives' watchdogs run on

@@ -244,6 +244,7 @@ class _Layout:
     fast: CompiledLayout
     id_bytes: bytes  # what the E2E CRC covers ahead of the payload: [data ID +] frame id
     need: int  # payload bytes the signals cover (little-endian): the shortest frame that carries them all
+    frame: dict  # what every frame of it has (can.Message's id and flags): cantools' properties, read once
 
 
 class _Codec:
@@ -266,6 +267,8 @@ class _Codec:
                 CompiledLayout(m),
                 m.frame_id.to_bytes(4, "little"),
                 max(((sg.start + sg.length + 7) // 8 for sg in m.signals), default=0),
+                {"arbitration_id": m.frame_id, "is_extended_id": m.is_extended_frame, "is_fd": m.is_fd,
+                 "bitrate_switch": m.is_fd},
             )
             self._by_id[m.frame_id] = lay
             self._by_name[m.name] = lay
@@ -282,23 +285,16 @@ class _Codec:
             lay = self._by_name[name]
         except KeyError:
             raise EncodeError(f"no message {name!r} in the resolved DBC") from None
-        m = lay.msg
-        if lay.crc_byte is not None:
+        crc = lay.crc_byte
+        if crc is not None:
             signals = {**signals, "Counter": counter & 0xFF}
         try:
             data = lay.fast.encode(signals)
         except (TypeError, ValueError, struct.error) as exc:
             raise EncodeError(f"{name}: {exc!r}") from exc
-        if lay.crc_byte is not None:
-            data[lay.crc_byte] = crc8_j1850(lay.id_bytes + data[: lay.crc_byte])
-        return can.Message(
-            arbitration_id=m.frame_id,
-            is_extended_id=m.is_extended_frame,
-            is_fd=m.is_fd,
-            bitrate_switch=m.is_fd,
-            data=data,
-            check=False,
-        )
+        if crc is not None:
+            data[crc] = crc8_j1850(lay.id_bytes + data[:crc])
+        return can.Message(data=data, check=False, **lay.frame)
 
     def lookup(self, frame_id: int) -> _Layout | None:
         return self._by_id.get(frame_id)

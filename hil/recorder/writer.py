@@ -134,7 +134,7 @@ class MCAPRecorder(can.Listener):
                 self._dec[(name, m.frame_id)] = (
                     self._channel(dbc_topic(name, m.name), self._schema(f"dbc.{m.name}", _signal_schema(m))),
                     tmpl, names.index("Cycle") if m.name == "SimTick" else None)  # SimTick: lockstep progress
-        self._raw_head: dict[tuple, str] = {}  # the raw JSON up to the data, per kind of frame
+        self._routes: dict[tuple, tuple] = {}  # per kind of frame: its stats, batch, channels, raw JSON head
         self._w.write_metadata(RUN_METADATA, metadata)
         now = time.time_ns()
         for fname, (media, data) in attachments.items():
@@ -157,20 +157,18 @@ class MCAPRecorder(can.Listener):
                      data: bytes) -> None:
         """One frame received at `t` (ns): raw, packed and, when the DBC knows it and it passes
         its checks, decoded."""
-        st = self.stats[bus_name]
+        key = (bus_name, frame_id, is_extended, is_fd, brs, len(data))
+        route = self._routes.get(key)
+        if route is None:
+            route = self._routes[key] = self._route(*key)
+        st, batch, raw_log, head, flags, check, dec = route
         st.frames += 1
-        batch = self._batch[bus_name]
-        batch.add(t, frame_id, is_extended | is_fd << 1 | brs << 2, data)
+        batch.add(t, frame_id, flags, data)
         if batch.n >= PACKED_BATCH:
             self._flush_packed(bus_name)
-        key = (bus_name, frame_id, is_extended, is_fd, len(data))
-        head = self._raw_head.get(key)
-        if head is None:
-            head = self._raw_head[key] = '{"id":%d,"is_extended":%s,"is_fd":%s,"dlc":%d,"data":[' % (
-                frame_id, "true" if is_extended else "false", "true" if is_fd else "false", len(data))
-        self._raw[bus_name].log((head + ",".join([BYTE_TEXT[b] for b in data]) + "]}").encode(), log_time=t)
+        raw_log((head + ",".join([BYTE_TEXT[b] for b in data]) + "]}").encode(), log_time=t)
         try:
-            lay = self.codecs[bus_name].check(frame_id, data)
+            lay = check(frame_id, data)
         except DecodeError as exc:
             codec = self.codecs[bus_name]
             if "unknown frame id" in str(exc):
@@ -181,10 +179,19 @@ class MCAPRecorder(can.Listener):
                 st.corrupt += 1
             return
         values = lay.fast.values(data)
-        chan, tmpl, tick_at = self._dec[(bus_name, frame_id)]
-        chan.log((tmpl % values).encode(), log_time=t)
+        chan_log, tmpl, tick_at = dec
+        chan_log((tmpl % values).encode(), log_time=t)
         if tick_at is not None:
             self.last_tick = int(values[tick_at])
+
+    def _route(self, bus_name: str, frame_id: int, is_extended: bool, is_fd: bool, brs: bool, n: int) -> tuple:
+        """Everything `record_frame` needs for one kind of frame, looked up once."""
+        head = '{"id":%d,"is_extended":%s,"is_fd":%s,"dlc":%d,"data":[' % (
+            frame_id, "true" if is_extended else "false", "true" if is_fd else "false", n)
+        dec = self._dec.get((bus_name, frame_id))
+        return (self.stats[bus_name], self._batch[bus_name], self._raw[bus_name].log, head,
+                is_extended | is_fd << 1 | brs << 2, self.codecs[bus_name].check,
+                (dec[0].log, dec[1], dec[2]) if dec is not None else None)
 
     def _flush_packed(self, bus_name: str) -> None:
         if self._batch[bus_name].n:

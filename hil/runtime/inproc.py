@@ -64,6 +64,7 @@ class InprocEngine:
         self.events: list[dict] = []
         self.now = 0.0
         self.t_run: float | None = None
+        self.t_loop = self.loop_s = 0.0  # wall clock of the cycles (first sample to last)
         self.recorder: RecorderCore | None = None
 
     # --------------------------------------------------------------- plumbing
@@ -90,23 +91,27 @@ class InprocEngine:
 
     def _deliver(self) -> None:
         """Every queued frame, in order, to the recorder and to each core that receives it."""
-        queue, routes, record = self.queue, self.routes, self.recorder.rec.record
-        emu, T = self.emulator, self.spec.cfg.period_s
+        queue, routes, record, collect = self.queue, self.routes, self.recorder.rec.record, self._collect
+        emu, T, wall0 = self.emulator, self.spec.cfg.period_s, self.wall0
+        status_at = self.recorder.next_wakeup()
+        now = self.now
         while queue:
             bus, msg = queue.popleft()
-            self.now += HOP_S
+            now += HOP_S
             if self.t_run is not None:
-                self.now = max(self.now, self.t_run + emu.k * T)
-            msg.timestamp = self.wall0 + self.now
+                now = max(now, self.t_run + emu.k * T)
+            self.now = now
+            msg.timestamp = wall0 + now
             record(bus, msg)
-            if self.now >= self.recorder.next_wakeup():
+            if now >= status_at:
                 self._recorder_status()
+                status_at = self.recorder.next_wakeup()
             for core in routes.get((bus, msg.arbitration_id), ()):
                 core.on_frame(bus, msg)
-                core.poll(self.now)
-                self._collect(core)
+                core.poll(now)
+                collect(core)
             if self.t_run is None and emu.running:
-                self.t_run = self.now
+                self.t_run, self.t_loop = now, time.perf_counter()
 
     def _timers(self) -> None:
         """Nothing queued: advance virtual time to the next timer and run the cores due."""
@@ -151,6 +156,7 @@ class InprocEngine:
                     t_status = time.monotonic()
                     self.on_status({"cycle": self.emulator.k, "cycles": n,
                                     "rate": self.emulator.k / (t_status - t_start)})
+            self.loop_s = time.perf_counter() - self.t_loop  # the cycles alone, without set-up
             ok, reason = True, "complete"
             self._event("supervisor", "bench_complete", {"cycles": n})
         except NodeFault as f:
