@@ -104,6 +104,8 @@ class ServoCore:
 
     # ------------------------------------------------------------------- inputs
     def on_frame(self, bus: str, msg: can.Message) -> None:
+        if msg.is_remote_frame:
+            return  # someone's RTR request on a drive's ID: no data of the drive's
         fid = msg.arbitration_id
         if fid == self.id_enc:
             if self.stage is Stage.RUN:  # samples before the axis runs are not acted on
