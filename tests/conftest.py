@@ -72,6 +72,15 @@ def run_hil(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
     return Bench(hil_argv(*args)).wait(timeout)
 
 
+def up_log(out, *args: str, timeout: float = 180):
+    """`hil up ARGS --out OUT`, which must succeed: the path of its log."""
+    from pathlib import Path
+
+    r = run_hil("up", *args, "--out", str(out), timeout=timeout)
+    assert r.returncode == 0, r.stderr
+    return Path(r.stdout.strip().splitlines()[-1])
+
+
 def inspect_json(path: str) -> dict:
     r = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", "--json", path], capture_output=True,
                        text=True, timeout=120)

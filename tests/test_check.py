@@ -11,7 +11,7 @@ import yaml
 
 from hil.tools.check import CheckResult, check_report, limits_for, write_junit
 from hil.errors import ConfigError, HilError
-from tests.conftest import run_hil
+from tests.conftest import run_hil, up_log
 
 REPORT = {
     "cycles": 500,
@@ -268,10 +268,7 @@ def test_junit_empty_and_escaping(tmp_path):
 # ------------------------------------------------------------------ CLI on a real log
 @pytest.fixture(scope="module")
 def log(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("check")
-    r = run_hil("up", "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.3", "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    return Path(r.stdout.strip().splitlines()[-1])
+    return up_log(tmp_path_factory.mktemp("check"), "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.3")
 
 
 @pytest.mark.multiprocess

@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.protocol.codec import NODE_CONTROLLER, NODE_RECORDER
-from tests.conftest import run_hil
+from tests.conftest import up_log
 
 pytestmark = pytest.mark.multiprocess
 
@@ -50,11 +50,9 @@ def per_id(path: str) -> dict[tuple[str, int], list[bytes]]:
     return out
 
 
-def up(out: Path, *args: str) -> str:
+def up(out: Path, *args: str) -> Path:
     # one data ID for both: it is CRC'd into every control frame (a run's own, to reject others')
-    r = run_hil("up", *args, "--lockstep", "--data-id", "0x1A2B", "--out", str(out), timeout=300)
-    assert r.returncode == 0, r.stderr
-    return r.stdout.strip().splitlines()[-1]
+    return up_log(out, *args, "--lockstep", "--data-id", "0x1A2B", timeout=300)
 
 
 @pytest.mark.parametrize("scenario", ["paper-fig15", "paper-fig16"])

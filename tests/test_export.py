@@ -30,7 +30,7 @@ from mcap.reader import make_reader
 
 from hil.errors import HilError
 from hil.tools.export import FORMATS, export_log, interface_names
-from tests.conftest import run_hil
+from tests.conftest import run_hil, up_log
 
 pytestmark = pytest.mark.multiprocess
 
@@ -41,10 +41,7 @@ US = 1e-6
 
 @pytest.fixture(scope="module")
 def log(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("export")
-    r = run_hil("up", "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.3", "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    return Path(r.stdout.strip().splitlines()[-1])
+    return up_log(tmp_path_factory.mktemp("export"), "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.3")
 
 
 @pytest.fixture(scope="module")

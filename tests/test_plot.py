@@ -13,7 +13,7 @@ from hil.logfile import load
 from hil.errors import HilError
 from hil.analysis.pairing import paired
 from hil.tools.plot import RunData, _fk, _Skip, nice_unit, plot_log, render
-from tests.conftest import run_hil
+from tests.conftest import up_log
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -21,10 +21,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 @pytest.fixture(scope="module")
 def log_path(tmp_path_factory) -> Path:
     """One 0.5 s joint-space run (Fig. 15) for the module."""
-    out = tmp_path_factory.mktemp("logs")
-    r = run_hil("up", "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.5", "--out", str(out))
-    assert r.returncode == 0, r.stderr
-    return Path(r.stdout.strip().splitlines()[-1])
+    return up_log(tmp_path_factory.mktemp("logs"), "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.5")
 
 
 @pytest.fixture(scope="module")
