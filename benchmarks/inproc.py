@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
 import time
 from collections import defaultdict, deque
@@ -31,13 +29,11 @@ import can
 import numpy as np
 
 import netns
+from lockstep import bench_run  # the multi-process lockstep rate, as lockstep.py measures it
 
 from hil import config
 from hil.runtime.inproc import InprocEngine
 from hil.runtime.spec import BenchSpec
-
-TICK = 0x1FFF0100
-
 
 def spec_of(scenario: str, duration: float) -> BenchSpec:
     cfg, _ = config.load(scenario)
@@ -51,17 +47,6 @@ def inproc_rate(scenario: str, duration: float, out: Path) -> float:
     if not res.ok:
         raise SystemExit(f"inproc {scenario}: {res.reason}")
     return res.expected_cycles / eng.loop_s  # the cycles, as the processes' rate (no start-up)
-
-
-def processes_rate(duration: float, out: Path) -> float:
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "up", "paper-fig15", "--lockstep", "--bus", "udp",
-                        "--duration", str(duration), "--out", str(out)], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"processes run failed: {r.stderr.strip()}")
-    from hil.logfile import load
-
-    tick = load(Path(r.stdout.strip().splitlines()[-1])).buses["control"][TICK]
-    return (len(tick.t) - 1) / ((tick.t[-1] - tick.t[0]) / 1e9)
 
 
 def breakdown(scenario: str, duration: float, out: Path) -> dict:
@@ -190,7 +175,7 @@ def main() -> None:
             runs["inproc paper-fig15"].append(inproc_rate("paper-fig15", a.duration, out))
             runs["inproc dual-arm12"].append(inproc_rate("dual-arm12", a.duration, out))
             if not a.no_processes:
-                runs["processes paper-fig15"].append(processes_rate(a.duration, out / str(i)))
+                runs["processes paper-fig15"].append(bench_run(a.duration, out / str(i), rt=False))
             print(f"run {i + 1}: " + "   ".join(f"{k} {v[-1]:6.0f} cycles/s" for k, v in runs.items()), flush=True)
         report = {"duration_s": a.duration,
                   "cycles_per_s": {k: [round(x) for x in v] for k, v in runs.items()},
