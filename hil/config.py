@@ -171,7 +171,7 @@ class Limit(_Strict):
 
 class RuntimeConfig(_Strict):
     lockstep_timeout_s: Pos = 3.0  # a lockstep input missing this long is a fault
-    loss_timeout_s: Pos = 0.5  # lockstep: an input that came corrupt and not again in this is lost (stale)
+    loss_timeout_s: Pos = 0.5  # lockstep: a servo's AccRef not in this long after its sample is lost (stale)
     heartbeat_timeout_s: Pos = 2.0  # a node silent this long stops the bench
     busy_wait_s: NonNeg = 0.00008  # realtime: spin this long before each deadline (oversleep p99 75 us here)
     drive_timeout_s: Pos = 5.0  # --no-emulator: every drive must heartbeat within this
@@ -180,13 +180,14 @@ class RuntimeConfig(_Strict):
 class Fault(_Strict):
     """One injected fault, from `at_cycle` (or `at_s`) on. Where each is applied: `hil.runtime.faults`."""
 
-    kind: Literal["kill", "corrupt", "babble", "encoder_stuck", "drive_error"]
+    kind: Literal["kill", "drop", "delay", "corrupt", "babble", "encoder_stuck", "drive_error"]
     at_cycle: int | None = Field(None, ge=0)
     at_s: NonNeg | None = None
     node: str | None = None  # kill: the node (servo<j>, controller, emulator, recorder); babble: the sender
-    message: str | None = None  # corrupt: a resolved control message, e.g. AccRef_J1
-    count: int = Field(1, ge=1)  # corrupt: frames, one a cycle from the start
-    probability: Annotated[float, Field(ge=0, le=1)] | None = None  # corrupt: each frame instead, seeded
+    message: str | None = None  # drop, delay, corrupt: a resolved control message, e.g. AccRef_J1
+    count: int = Field(1, ge=1)  # drop, delay, corrupt: that many frames of it, from the start on
+    probability: Annotated[float, Field(ge=0, le=1)] | None = None  # instead: each frame, seeded
+    delay_cycles: int = Field(2, ge=1)  # delay: held back this many of the sender's cycles
     joint: int | None = Field(None, ge=0)  # encoder_stuck, drive_error
     duration_s: Pos = 0.05  # encoder_stuck, babble
     error: int = Field(0x1, ge=1)  # drive_error: the ODrive error bits the drive raises (0x1: INITIALIZING)
@@ -196,8 +197,8 @@ class Fault(_Strict):
     def _when(self) -> "Fault":
         if (self.at_cycle is None) == (self.at_s is None):
             raise ValueError("faults: give one of at_cycle or at_s")
-        need = {"kill": "node", "corrupt": "message", "babble": "node", "encoder_stuck": "joint",
-                "drive_error": "joint"}[self.kind]
+        need = {"kill": "node", "drop": "message", "delay": "message", "corrupt": "message", "babble": "node",
+                "encoder_stuck": "joint", "drive_error": "joint"}[self.kind]
         if getattr(self, need) is None:
             raise ValueError(f"faults: {self.kind} needs {need}")
         return self

@@ -74,14 +74,27 @@ def test_servo_lockstep_waits_for_the_acc_ref_of_its_own_previous_cycle():
     assert js["Counter"] == 1 and js["AccRefStale"] == 0 and s.stale == 0
 
 
-def test_servo_lockstep_timeout_is_a_fault_naming_the_cycle():
+def test_servo_lockstep_runs_stale_once_the_awaited_acc_ref_is_lost():
     sp = spec()
     s, t = running_servo(sp)
     feed(s, "drive", encoder(sp, 0), t + T)
-    feed(s, "drive", encoder(sp, 0), t + 2 * T)
-    assert s.next_wakeup() == pytest.approx(t + T + sp.cfg.runtime.lockstep_timeout_s)  # since its last step
-    with pytest.raises(NodeFault, match="no AccRef for cycle 0"):
-        s.poll(t + 2 * T + sp.cfg.runtime.lockstep_timeout_s + 1e-3)
+    s.take()
+    feed(s, "drive", encoder(sp, 0), t + 2 * T)  # AccRef(0) never comes
+    loss = sp.cfg.runtime.loss_timeout_s
+    assert s.next_wakeup() == pytest.approx(t + 2 * T + loss)
+    s.poll(t + 2 * T + loss / 2)
+    assert s.take() == [] and s.stale == 0  # still waiting
+    s.poll(s.next_wakeup())
+    js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+    assert js["Counter"] == 1 and js["AccRefStale"] == 1 and s.stale == 1
+
+
+def test_servo_lockstep_without_encoder_samples_is_a_fault_naming_the_cycle():
+    sp = spec()
+    s, t = running_servo(sp)
+    feed(s, "drive", encoder(sp, 0), t + T)
+    with pytest.raises(NodeFault, match="encoder estimate of drive node 0 missing"):
+        s.poll(s.next_wakeup())
 
 
 def test_servo_realtime_acts_on_the_freshest_sample_and_counts_the_skipped():

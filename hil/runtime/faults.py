@@ -1,8 +1,11 @@
 """Fault injection (`faults:` in the config), the part applied to what a node sends. Pure:
 frames and the sender's cycle in, frames out; both engines run it on every node's outbox.
 
-- corrupt: `count` frames of `message` (or each with `probability`, seeded) get their first
-  byte inverted, so their E2E CRC fails: a receiver must count them and never apply them;
+- drop: `count` frames of `message` (or each with `probability`, seeded) never reach the
+  bus: the receiver's counter check counts them lost;
+- delay: they reach it `delay_cycles` of the sender's cycles late;
+- corrupt: they get their first byte inverted, so their E2E CRC fails: a receiver must count
+  them and never apply them;
 - babble: the node floods `frames_per_cycle` frames of the highest-priority 11-bit ID,
   which no DBC message has, for `duration_s`: the bus load shows it, receivers filter it.
 
@@ -26,29 +29,36 @@ BABBLE_DATA = bytes([0xAA] * 8)
 class FaultPlan:
     def __init__(self, spec: BenchSpec, node: str):
         cfg, T = spec.cfg, spec.cfg.period_s
-        self.corrupt: dict[int, list] = {}  # frame id -> [fault, start cycle, frames left]
+        self.hits: dict[int, list] = {}  # frame id -> [fault, start cycle, frames left]
         for f in cfg.faults:
-            if f.kind == "corrupt":
+            if f.kind in ("drop", "delay", "corrupt"):
                 fid = spec.control.message(f.message).frame_id
-                self.corrupt.setdefault(fid, []).append([f, f.start_cycle(T), f.count])
+                self.hits.setdefault(fid, []).append([f, f.start_cycle(T), f.count])
+        self.held: list[tuple[int, tuple[str, can.Message]]] = []  # delayed: (release cycle, frame)
         self.babble = [(f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)), f.frames_per_cycle)
                        for f in cfg.faults if f.kind == "babble" and f.node == node]
         self.rng = random.Random(cfg.seed * 1_000_003 + zlib.crc32(node.encode()))
         self._babbled = -1
-        self.active = bool(self.corrupt or self.babble)
+        self.active = bool(self.hits or self.babble)
 
     def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int) -> list[tuple[str, can.Message]]:
         """What goes on the bus instead of `frames`, sent at the sender's `cycle`."""
-        if self.corrupt:
-            for _, msg in frames:
-                for entry in self.corrupt.get(msg.arbitration_id, ()):
-                    f, start, left = entry
-                    if cycle < start or left <= 0:
-                        continue
-                    if f.probability is None or self.rng.random() < f.probability:
-                        msg.data[0] ^= 0xFF
-                        if f.probability is None:
-                            entry[2] -= 1
+        if self.hits:
+            out = []
+            for frame in frames:
+                f = self._hit(frame[1].arbitration_id, cycle)
+                if f is None:
+                    out.append(frame)
+                elif f.kind == "corrupt":
+                    frame[1].data[0] ^= 0xFF
+                    out.append(frame)
+                elif f.kind == "delay":
+                    self.held.append((cycle + f.delay_cycles, frame))
+                # drop: gone
+            if self.held and self.held[0][0] <= cycle:
+                out += [fr for due, fr in self.held if due <= cycle]
+                self.held = [(due, fr) for due, fr in self.held if due > cycle]
+            frames = out
         for start, end, n in self.babble:
             if start <= cycle < end and cycle != self._babbled:
                 self._babbled = cycle
@@ -56,3 +66,16 @@ class FaultPlan:
                                                            is_fd=True, bitrate_switch=True, data=BABBLE_DATA,
                                                            check=False)) for _ in range(n)]
         return frames
+
+    def _hit(self, frame_id: int, cycle: int):
+        """The fault this frame falls to, if any (counting it)."""
+        for entry in self.hits.get(frame_id, ()):
+            f, start, left = entry
+            if cycle < start or left <= 0:
+                continue
+            if f.probability is None:
+                entry[2] -= 1
+                return f
+            if self.rng.random() < f.probability:
+                return f
+        return None

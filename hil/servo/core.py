@@ -65,8 +65,7 @@ class ServoCore:
         self.stop_hold_s = sc.stop_hold_s
         self.stop_at: float | None = None  # a controlled stop ends then
         self.loss_timeout = spec.cfg.runtime.loss_timeout_s
-        self.acc_corrupt = False  # an AccRef came corrupt while this cycle's was awaited
-        self.t_lost: float | None = None  # lockstep: since then the awaited AccRef may be lost
+        self.t_lost: float | None = None  # lockstep: since then (its sample) the awaited AccRef is due
         self.input_timeout = spec.cfg.runtime.lockstep_timeout_s if self.lockstep else sc.encoder_timeout_s
         self.s = ServoState()
         self.bringup = Bringup()
@@ -115,7 +114,6 @@ class ServoCore:
                 _, sig = self.cc.decode(fid, msg.data)
             except DecodeError:
                 self.corrupt += 1  # counted, never applied
-                self.acc_corrupt = True
                 return
             self.acc_ref = (int(sig["Counter"]), float(sig["AccRef"]), bool(sig["Hold"]), msg.timestamp)
         elif fid == self.id_ctl:
@@ -226,12 +224,13 @@ class ServoCore:
             self._step(enc, sig, now)
 
     def _lost(self, now: float) -> bool:
-        """Lockstep: the awaited AccRef came corrupt and, `runtime.loss_timeout_s` on, not
-        again: it is lost, and this cycle runs stale. (A corrupt frame of someone else's, a
-        cross-talking bench's, is followed by the genuine one well within that.)"""
-        if self.acc_corrupt and self.t_lost is None:
+        """Lockstep: the awaited AccRef is not in `runtime.loss_timeout_s` after the sample: it
+        is lost (dropped, or corrupt on the wire), and this cycle runs stale, counted. It comes
+        within milliseconds otherwise: the controller sends it as the emulator makes the
+        sample, so a lockstep run's frames do not depend on this."""
+        if self.t_lost is None:
             self.t_lost = now
-        return self.t_lost is not None and now >= self.t_lost + self.loss_timeout
+        return now >= self.t_lost + self.loss_timeout
 
     def _freshest(self) -> can.Message:
         """Realtime: only the newest sample is acted on. Older ones (a stall held us up) still
@@ -278,7 +277,7 @@ class ServoCore:
                 servo_node(self.j), NodeRole.SERVO, NodeState.HOLD if out.holding else NodeState.RUN,
                 k, 0, self.stale, self.status_counter)))
         self.t_enc_prev = enc.timestamp
-        self.acc_corrupt, self.t_lost = False, None
+        self.t_lost = None
         self.k = k + 1
         if self.k >= self.n:
             self.stage = Stage.DONE
