@@ -209,9 +209,7 @@ class ServoCore:
                 return
             if self.lockstep:
                 if self.k > 0 and not self.acc_ref_in() and self.stop_at is None and not self._lost(now):
-                    if now >= self.t_wait + self.input_timeout:
-                        raise self._fault(f"no AccRef for cycle {self.k - 1} (lockstep timeout)")
-                    return
+                    return  # AccRef(k-1) awaited, until it is lost
                 enc = self.enc.pop(0)
             else:
                 enc = self._freshest()
