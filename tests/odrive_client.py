@@ -40,8 +40,9 @@ def load_db():
 
 
 class Client:
-    def __init__(self, bus: can.BusABC, db, node: int):
+    def __init__(self, bus: can.BusABC, db, node: int, scale: float = 1.0):
         self.bus, self.db, self.node = bus, db, node
+        self.scale = scale  # multiplies every `wait` timeout (slow machines), not the setpoint phases
         self.last: dict[str, dict] = {}
 
     def msg(self, name: str):
@@ -75,6 +76,7 @@ class Client:
                 self.last[m.name.split("_", 1)[1]] = m.decode(bytes(msg.data), decode_choices=False)
 
     def wait(self, name: str, pred, timeout: float, keepalive=None, what: str = "") -> dict:
+        timeout *= self.scale
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.last.pop(name, None)
@@ -85,8 +87,9 @@ class Client:
         raise AssertionError(f"node {self.node}: no {name} {what} within {timeout} s (last: {self.last.get(name)})")
 
 
-def session(bus: can.BusABC, db, node: int = 0) -> dict:
-    c, seen = Client(bus, db, node), {}
+def session(bus: can.BusABC, db, node: int = 0, scale: float = 1.0, hold: float = 1.0) -> dict:
+    """`scale` multiplies the timeouts, `hold` the torque, velocity and position phases (slow machines)."""
+    c, seen = Client(bus, db, node, scale), {}
     c.wait("Heartbeat", lambda s: True, 2.0, what="from power-on")
     enc0 = c.wait("Get_Encoder_Estimates", lambda s: True, 2.0, what="streamed from power-on")
     # torque control
@@ -96,18 +99,18 @@ def session(bus: can.BusABC, db, node: int = 0) -> dict:
     hb = c.wait("Heartbeat", lambda s: s["Axis_State"] == CLOSED_LOOP, 1.0, what="in CLOSED_LOOP_CONTROL")
     seen["armed"] = hb
     torque = lambda: c.send("Set_Input_Torque", Input_Torque=0.1)  # noqa: E731
-    c.pump(0.3, torque)
+    c.pump(0.3 * hold, torque)
     seen["torque_vel"] = c.last["Get_Encoder_Estimates"]["Vel_Estimate"]
     # velocity control
     c.send("Set_Controller_Mode", Control_Mode=VELOCITY_CONTROL, Input_Mode=PASSTHROUGH)
     vel = lambda: c.send("Set_Input_Vel", Input_Vel=-5.0, Input_Torque_FF=0.0)  # noqa: E731
-    c.pump(0.5, vel)
+    c.pump(0.5 * hold, vel)
     seen["vel"] = c.last["Get_Encoder_Estimates"]["Vel_Estimate"]
     # position control, from where it is now
     c.send("Set_Controller_Mode", Control_Mode=POSITION_CONTROL, Input_Mode=PASSTHROUGH)
     target = c.last["Get_Encoder_Estimates"]["Pos_Estimate"] + 2.0
     pos = lambda: c.send("Set_Input_Pos", Input_Pos=target, Vel_FF=0.0, Torque_FF=0.0)  # noqa: E731
-    c.pump(1.0, pos)
+    c.pump(1.0 * hold, pos)
     seen["pos_target"], seen["pos"] = target, c.last["Get_Encoder_Estimates"]["Pos_Estimate"]
     # RTR reads, each answered (they feed the watchdog too)
     for name in RTR_READS:
@@ -127,11 +130,34 @@ def session(bus: can.BusABC, db, node: int = 0) -> dict:
     return seen
 
 
-def main() -> None:
-    interface, channel = sys.argv[1], sys.argv[2]
-    kw = {"port": int(sys.argv[3])} if len(sys.argv) > 3 else {}
+def check(seen: dict, cfg, slack: float = 1.0) -> None:
+    """What a session against an emulated ODrive must have seen (`cfg`: the emulator's config).
+    `slack` widens the control tolerances and the watchdog's time where the drive is sampled
+    far slower than its period (software emulation)."""
+    assert seen["armed"]["Axis_Error"] == 0
+    assert seen["torque_vel"] > 0.1  # a positive torque on a free joint speeds it up
+    assert abs(seen["vel"] + 5.0) <= 0.5 * slack, seen["vel"]  # velocity control holds its setpoint
+    assert abs(seen["pos"] - seen["pos_target"]) <= 0.05 * slack, seen  # position control gets there
+    assert abs(seen["Get_Bus_Voltage_Current"]["Bus_Voltage"] - cfg.emulator.drive.vbus_voltage) < 1e-3
+    assert seen["Get_Version"]["Fw_Version_Major"] == 0 and seen["Get_Version"]["Fw_Version_Minor"] == 6
+    assert seen["watchdog_hb"]["Axis_Error"] & WATCHDOG_TIMER_EXPIRED, seen["watchdog_hb"]
+    assert seen["watchdog_s"] < cfg.emulator.drive.watchdog_timeout_s + 0.5 * slack, seen["watchdog_s"]
+    assert seen["cleared_hb"]["Axis_Error"] == 0 and seen["idle_hb"]["Axis_State"] == IDLE
+
+
+def main(scale: float = 1.0, hold: float = 1.0) -> None:
+    """`odrive_client.py INTERFACE CHANNEL [PORT] [--scale S] [--hold H]`: see `session`."""
+    args, opt = sys.argv[1:], {"--scale": scale, "--hold": hold}
+    for flag in opt:
+        if flag in args:
+            i = args.index(flag)
+            opt[flag] = float(args[i + 1])
+            del args[i:i + 2]
+    scale, hold = opt["--scale"], opt["--hold"]
+    interface, channel = args[0], args[1]
+    kw = {"port": int(args[2])} if len(args) > 2 else {}
     with can.Bus(interface=interface, channel=channel, **kw) as bus:
-        print(json.dumps(session(bus, load_db()), default=float))
+        print(json.dumps(session(bus, load_db(), scale=scale, hold=hold), default=float))
 
 
 if __name__ == "__main__":

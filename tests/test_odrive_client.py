@@ -16,6 +16,7 @@ import pytest
 from hil import config
 from hil.runtime.spec import BenchSpec
 from tests.conftest import netns_prefix
+from tests.odrive_client import check
 
 pytestmark = [pytest.mark.multiprocess,
               pytest.mark.skipif(not netns_prefix(), reason="needs unshare -n: the drive and its client "
@@ -51,16 +52,7 @@ def run(tmp_path_factory):
 def test_a_dbc_client_arms_drives_and_reads_an_emulated_axis(run):
     out, rc = run
     assert rc["client"] == 0, (out / "client.err").read_text()
-    seen = json.loads((out / "client.json").read_text())
-    assert seen["armed"]["Axis_Error"] == 0
-    assert seen["torque_vel"] > 0.1  # a positive torque on a free joint speeds it up
-    assert seen["vel"] == pytest.approx(-5.0, abs=0.5)  # velocity control holds its setpoint
-    assert seen["pos"] == pytest.approx(seen["pos_target"], abs=0.05)  # position control gets there
-    assert seen["Get_Bus_Voltage_Current"]["Bus_Voltage"] == pytest.approx(CFG.emulator.drive.vbus_voltage)
-    assert seen["Get_Version"]["Fw_Version_Major"] == 0 and seen["Get_Version"]["Fw_Version_Minor"] == 6
-    wd = CFG.emulator.drive.watchdog_timeout_s
-    assert seen["watchdog_hb"]["Axis_Error"] & 0x01000000 and seen["watchdog_s"] < wd + 0.5
-    assert seen["cleared_hb"]["Axis_Error"] == 0 and seen["idle_hb"]["Axis_State"] == 1
+    check(json.loads((out / "client.json").read_text()), CFG)
 
 
 def test_stand_alone_emulator_runs_until_ctrl_c_or_its_duration(run):

@@ -12,7 +12,9 @@ HIL_VM_TIMEOUT (s) bounds the whole VM run.
 The VM runs under TCG (no KVM), 10-50x slower than the host. The full `hil up` therefore
 runs paper-fig15 with its wall-clock liveness limits raised (SLOW_VM_OVERRIDES in the config,
 and two supervisor constants in UP); nothing that decides which frames are sent or recorded
-is changed. The non-root `hil up` is the plain command.
+is changed. The non-root `hil up` is the plain command. The stock ODrive client
+(tests/odrive_client.py) runs last, against a stand-alone emulator at 100 Hz (ODRIVE_VM_OVERRIDES:
+at 1 kHz it cannot keep real time under TCG), with its timeouts and setpoint phases lengthened (--scale, --hold).
 """
 
 from __future__ import annotations
@@ -45,6 +47,32 @@ SLOW_VM_OVERRIDES = """\
 runtime: {heartbeat_timeout_s: 300.0, lockstep_timeout_s: 120.0}
 servo: {bringup_timeout_s: 60.0}
 """
+
+# The stand-alone emulator of the ODrive-client step: paper-fig15 at 100 Hz. Under TCG one
+# plant period (4 substeps of Pinocchio's ABA) costs about 9 ms, ~300x the host: at the
+# scenario's 1 kHz the free-running emulator falls behind, integrates the missed periods, and
+# falls further behind. At 100 Hz it keeps real time; the encoder PLL is slowed to stay stable
+# at 4 substeps, the heartbeat is ODrive's default 100 ms, and the watchdog is 0.5 s, not 0.1 s
+# (a 100 ms stall of the client under TCG would trip it). On the host the client's checks pass
+# with these settings as they do with the scenario's (tests/test_odrive_client.py).
+ODRIVE_VM_OVERRIDES = {"period_s": 0.01,
+                       "emulator": {"pll_bandwidth": 200.0, "substeps": 4, "heartbeat_period_s": 0.1,
+                                    "drive": {"watchdog_timeout_s": 0.5}}}
+
+
+def _odrive_scenario(text: str) -> str:
+    import yaml
+
+    d = yaml.safe_load(text)
+    for k, v in ODRIVE_VM_OVERRIDES.items():
+        if isinstance(v, dict):
+            d.setdefault(k, {})
+            for k2, v2 in v.items():
+                d[k][k2] = {**d[k].get(k2, {}), **v2} if isinstance(v2, dict) else v2
+        else:
+            d[k] = v
+    return yaml.safe_dump(d, sort_keys=False)
+
 
 # Runs inside the VM as root, with the host's python: `python3 driver.py OUTDIR`.
 _IN_VM = r'''
@@ -261,6 +289,49 @@ def _():
     return {"was_up": bool(down), "now_up": bool(up)}
 
 
+# A stock ODrive client (tests/odrive_client.py: ODrive's DBC and cantools only) against a
+# stand-alone free-running emulator on vcan1, with candump -L watching the RTR ids of node 0
+# (kernel filters, so it wakes only for the requests and their answers). The client starts
+# right after the emulator, both import meanwhile; its timeouts are scaled for TCG
+# (ODRIVE_SCALE), its setpoint phases are not. The emulator runs paper-fig15 at 100 Hz
+# (ODRIVE_VM_OVERRIDES, written by the host): at 1 kHz it cannot keep real time here.
+ODRIVE_SCALE = 40
+ODRIVE_HOLD = 3  # the emulator samples only some periods here (it integrates the others): hold longer
+ODRIVE_RTR_IDS = (0x014, 0x017, 0x000, 0x015, 0x01C, 0x01D, 0x003)  # node 0: Get_Iq .. Get_Error
+
+
+@step("odrive")
+def _():
+    client = str(Path("tests/odrive_client.py").resolve())
+    emu_log = open(out / "odrive_emulator.log", "w")
+    emu = subprocess.Popen(HIL + ["node", "emulator", str(out / "odrive-fig15.yaml"),
+                                  "--bus", "drive=socketcan:vcan1", "--bus", "control=socketcan:vcan0",
+                                  "--free-run"],
+                           stdout=emu_log, stderr=subprocess.STDOUT)
+    dump = open(out / "odrive_candump.log", "w")
+    flt = ",".join(f"{i:03X}:7FF" for i in ODRIVE_RTR_IDS)
+    cd = subprocess.Popen(["candump", "-L", "vcan1," + flt], stdout=dump, stderr=subprocess.PIPE, text=True)
+    r = run([sys.executable, client, "socketcan", "vcan1", "--scale", str(ODRIVE_SCALE),
+             "--hold", str(ODRIVE_HOLD)], timeout=600)
+    res = {"client": r, "scale": ODRIVE_SCALE, "emu_running": emu.poll() is None,
+           "candump_running": cd.poll() is None}
+    t0 = time.monotonic()
+    for p in (cd, emu):
+        p.send_signal(signal.SIGINT)
+    for p in (cd, emu):
+        try:
+            p.wait(120)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+    res.update(emu_rc=emu.returncode, stop_s=round(time.monotonic() - t0, 2), candump_rc=cd.returncode,
+               candump_stderr=cd.stderr.read())
+    emu_log.close()
+    dump.close()
+    res["emu_log"] = (out / "odrive_emulator.log").read_text()[-3000:]
+    return res
+
+
 R["done"] = True
 save()
 '''
@@ -290,6 +361,7 @@ def vm():
 
     _, text = load("paper-fig15")
     (out / "paper-fig15.yaml").write_text(text.rstrip("\n") + "\n" + SLOW_VM_OVERRIDES)
+    (out / "odrive-fig15.yaml").write_text(_odrive_scenario(text))
     script = f'python3 {out / "driver.py"} {out}\n'
     t0 = time.monotonic()
     try:
@@ -491,6 +563,58 @@ def test_fd_64_byte_frame_with_brs_crosses_vcan0(vm):
 def test_open_bus_brings_a_down_vcan_up(vm):
     s = _step(vm, "bring_up")
     assert (s["was_up"], s["now_up"]) == (False, True), s
+
+
+def _odrive(vm) -> dict:
+    s = _step(vm, "odrive")
+    r = s["client"]
+    assert r["rc"] == 0, _fmt(r) + "\nemulator:\n" + s["emu_log"]
+    return s
+
+
+def test_a_dbc_client_drives_an_emulated_odrive_over_socketcan(vm):
+    """tests/odrive_client.py on vcan1 against `hil node emulator --free-run`: the checks of
+    tests/test_odrive_client.py (udp), on real SocketCAN."""
+    from hil import config
+    from tests.odrive_client import check
+
+    s = _odrive(vm)
+    assert s["emu_running"], "the emulator ended before the client did:\n" + s["emu_log"]
+    seen = json.loads(s["client"]["stdout"])
+    cfg, _ = config.load(str(vm["_dir"] / "odrive-fig15.yaml"))
+    # a sample only every ~0.2 s under TCG: the control figures and the watchdog's time loosely
+    check(seen, cfg, slack=10.0)
+    assert s["emu_rc"] == 0, s["emu_log"]  # Ctrl-C: a clean stop
+    print(f"ODrive client on vcan1: {s['client']['s']} s (with its start-up), watchdog seen after "
+          f"{seen['watchdog_s']:.2f} s; emulator stopped in {s['stop_s']} s")
+
+
+def test_candump_sees_the_rtr_requests_and_their_answers(vm):
+    """The wire, seen from outside: each of the client's RTR reads is an `R` frame on vcan1,
+    answered by a data frame of the same id, which ODrive's DBC decodes to what the client got."""
+    from tests.odrive_client import RTR_READS, load_db
+
+    s = _odrive(vm)
+    assert s["candump_running"] and s["candump_rc"] in (0, 130, -2), s["candump_stderr"]
+    seen = json.loads(s["client"]["stdout"])
+    db = load_db()
+    frames: dict[int, list[tuple[str, bytes]]] = collections.defaultdict(list)  # id -> [(kind, data)]
+    for line in (vm["_dir"] / "odrive_candump.log").read_text().splitlines():
+        parts = line.split()
+        if len(parts) != 3 or parts[1] != "vcan1" or "#" not in parts[2]:
+            continue
+        cid_s, _, data = parts[2].partition("#")
+        frames[int(cid_s, 16)].append(("R", b"") if data.startswith("R") else ("D", bytes.fromhex(data)))
+    for name in RTR_READS:
+        m = db.get_message_by_name(f"Axis0_{name}")
+        got = frames.get(m.frame_id, [])
+        kinds = "".join(k for k, _ in got)
+        assert "R" in kinds and "D" in kinds[kinds.index("R"):], f"{name} ({m.frame_id:#05x}): {kinds!r}"
+        answer = next(d for k, d in got[kinds.index("R"):] if k == "D")
+        assert m.decode(answer, decode_choices=False) == pytest.approx(seen[name]), name
+    version = db.get_message_by_name("Axis0_Get_Version")
+    answer = next(d for k, d in frames[version.frame_id] if k == "D")
+    assert db.decode_message(version.frame_id, answer)["Fw_Version_Minor"] == 6
 
 
 # --------------------------------------------------------------- host-side: the error message logic
