@@ -55,9 +55,13 @@ class EmulatorCore:
             for j, lim in zip(cfg.joints, self.plant.tau_lim_motor.tolist())]
         self.by_node = {a.node_id: a for a in self.axes}
         self.rec_id = self.cc.message(f"NodeStatus_{NODE_RECORDER}").frame_id
-        # every message of its axes: commands, and RTR requests on the IDs of what it sends
+        # its axes' commands, and RTR requests on the IDs of what it sends only when asked; the
+        # IDs it streams (encoder estimates, heartbeats) only where a client may request them
+        # too (`free_run`): a socket gets its own frames back, and the kernel filter drops them
+        streamed = {"Get_Encoder_Estimates", "Heartbeat"}
         self.subscriptions = {
-            "drive": [m.frame_id for m in dc.db.messages if dc.lookup(m.frame_id).index in self.by_node],
+            "drive": [m.frame_id for m in dc.db.messages if (lay := dc.lookup(m.frame_id)).index in self.by_node
+                      and (free_run or lay.base not in streamed)],
             "control": [self.rec_id]}
         self.lockstep = spec.lockstep
         self.n = cfg.cycles
