@@ -126,6 +126,7 @@ class EmulatorNode(Node):
             # VM, a timer wake-up costs nobody else anything
             self.clock.sleep_until(t0 + (core.k + 0.5) * T)
             core.send_truth()
+            self._flush()  # at mid-period, once the servos are done: not near the next deadline
             drain(drive, self._feed_drive)
             cutoff = t0 + (core.k + 1) * T - late_margin
             while not core.torques_in():

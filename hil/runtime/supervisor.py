@@ -26,6 +26,7 @@ from hil.errors import HilError
 from hil.runtime.stops import StopCategory
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
+SEND_ONLY_ID = 0x7FF  # the supervisor's drive socket only sends: its filter passes an ID no drive sends
 RECORDER_GRACE_S = 5.0  # the recorder drains (at most 3.2 s) and finalizes; never cut that short
 
 
@@ -297,7 +298,7 @@ class Supervisor:
         try:
             # sends only (Estop to a dead servo's axis), so its receive queue stays small; the
             # frames are built now, so that a fault costs a send and no DBC resolution
-            self.drive_tx = self.spec.open("drive", [], rcvbuf=1 << 16)
+            self.drive_tx = self.spec.open("drive", [SEND_ONLY_ID], rcvbuf=1 << 16)
             self.estop_frames = {j.node_id: self.spec.drive.estop(j.node_id) for j in cfg.joints}
             order = [("recorder", "recorder", None)]
             if self.emulator:
