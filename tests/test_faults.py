@@ -116,6 +116,9 @@ def test_killed_servo_axis_is_disarmed_and_the_others_hold_then_idle(tmp_path):
     assert all(v is not None for v in safe.values()), safe  # every axis ended IDLE
     onset = [e for e in rep["events"] if e["event"] == "stop"][0]["t_detect_ns"]
     assert holding_after(path, onset - int(5e6), [0, 2]) == {0: True, 2: True}  # the others held first
+    text = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", str(path)], capture_output=True, text=True,
+                          timeout=120).stdout
+    assert "stopped:" in text and "servo1 died" in text  # the text report says how it stopped
 
 
 def test_killed_controller_makes_every_servo_hold_then_idle(tmp_path):

@@ -62,6 +62,15 @@ def render_text(r: dict) -> str:
             if "expected_lag_ms" in s:
                 line += f" (1/g {s['expected_lag_ms']:.2f} ms)"
         con.print(line)
+    f = r.get("faults") or {}
+    if "node" in f:
+        safe = ", ".join(f"{j} {'never' if v is None else f'{v:.1f} ms'}" for j, v in f["safe_ms"].items())
+        detect = "unknown" if f["detect_ms"] is None else f"{f['detect_ms']:.1f} ms"
+        con.print(f"[red]stopped:[/red] {f['reason']} (category {f['category']}); detected {detect} after "
+                  f"its last frame; IDLE after {safe}")
+    for j, e in (f.get("drive_error") or {}).items():
+        con.print(f"[red]drive error[/red] {j}: 0x{e['error']:X}, IDLE after {e['idle_ms']} ms, "
+                  f"{e['torque_frames_after']} torque setpoints sent to it after")
     integ = r.get("integrity")
     if integ:
         con.print(f"[red]integrity:[/red] {len(integ['damaged_chunks'])} damaged chunk(s)"
