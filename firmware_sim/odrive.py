@@ -56,16 +56,6 @@ class AxisError(IntFlag):
     ESTOP_REQUESTED = 0x02000000
 
 
-AXIS_STATE_IDLE = AxisState.IDLE
-AXIS_STATE_CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
-CONTROL_MODE_TORQUE = ControlMode.TORQUE_CONTROL
-CONTROL_MODE_VELOCITY = ControlMode.VELOCITY_CONTROL
-CONTROL_MODE_POSITION = ControlMode.POSITION_CONTROL
-INPUT_MODE_PASSTHROUGH = InputMode.PASSTHROUGH
-AXIS_ERROR_WATCHDOG_TIMER_EXPIRED = AxisError.WATCHDOG_TIMER_EXPIRED
-AXIS_ERROR_ESTOP_REQUESTED = AxisError.ESTOP_REQUESTED
-
-
 # Master -> drive commands, as values (moteus style: built here, encoded and sent elsewhere)
 @dataclass(frozen=True)
 class ClearErrors:
@@ -123,7 +113,7 @@ class Bringup:
                     SetInputTorque(0.0), SetAxisState(AxisState.CLOSED_LOOP_CONTROL)]
             return replace(self, phase=Phase.REQUESTED, t_requested=now), cmds
         if self.phase is Phase.REQUESTED:
-            if hb is not None and hb.axis_state == AXIS_STATE_CLOSED_LOOP and hb.axis_error == 0:
+            if hb is not None and hb.axis_state == AxisState.CLOSED_LOOP_CONTROL and hb.axis_error == 0:
                 return replace(self, phase=Phase.RUNNING), []
             if now - self.t_requested > timeout_s:
                 why = (f"axis error 0x{hb.axis_error:X}" if hb and hb.axis_error else
@@ -131,7 +121,7 @@ class Bringup:
                 return replace(self, phase=Phase.FAULT, reason=why), [SetAxisState(AxisState.IDLE)]
             return self, []
         if self.phase is Phase.RUNNING:
-            if hb is not None and (hb.axis_error or hb.axis_state != AXIS_STATE_CLOSED_LOOP):
+            if hb is not None and (hb.axis_error or hb.axis_state != AxisState.CLOSED_LOOP_CONTROL):
                 why = f"axis left closed loop (state {hb.axis_state}, error 0x{hb.axis_error:X})"
                 return replace(self, phase=Phase.FAULT, reason=why), list(SHUTDOWN_COMMANDS)
             return self, []

@@ -17,7 +17,7 @@ import pytest
 from firmware_sim.servo import ServoParams, joint_from_encoder, motor_torque
 from hil import config
 from hil.runtime.spec import BenchSpec
-from firmware_sim.odrive import AXIS_ERROR_ESTOP_REQUESTED, AXIS_STATE_CLOSED_LOOP, AXIS_STATE_IDLE, CONTROL_MODE_TORQUE
+from firmware_sim.odrive import AxisError, AxisState, ControlMode
 from hil.emulator.axis import Axis
 from hil.emulator.plant import Plant
 from hil.emulator.node import EmulatorNode
@@ -147,20 +147,20 @@ def test_payload_adds_gravity_torque(com_x):
 
 # ------------------------------------------------------------------ Axis (CANSimple)
 def closed_loop_torque(a: Axis) -> Axis:
-    a.handle("Set_Controller_Mode", {"Control_Mode": CONTROL_MODE_TORQUE, "Input_Mode": 1})
-    a.handle("Set_Axis_State", {"Axis_Requested_State": AXIS_STATE_CLOSED_LOOP})
+    a.handle("Set_Controller_Mode", {"Control_Mode": ControlMode.TORQUE_CONTROL, "Input_Mode": 1})
+    a.handle("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
     return a
 
 
 def test_axis_torque_needs_closed_loop_and_torque_mode():
     a = Axis(0)
-    assert a.state == AXIS_STATE_IDLE and not a.torque_enabled
-    assert a.handle("Set_Axis_State", {"Axis_Requested_State": AXIS_STATE_CLOSED_LOOP})
-    assert a.state == AXIS_STATE_CLOSED_LOOP
+    assert a.state == AxisState.IDLE and not a.torque_enabled
+    assert a.handle("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
+    assert a.state == AxisState.CLOSED_LOOP_CONTROL
     assert not a.torque_enabled  # still in ODrive's default position control
-    a.handle("Set_Controller_Mode", {"Control_Mode": CONTROL_MODE_TORQUE, "Input_Mode": 1})
+    a.handle("Set_Controller_Mode", {"Control_Mode": ControlMode.TORQUE_CONTROL, "Input_Mode": 1})
     assert a.torque_enabled
-    a.handle("Set_Axis_State", {"Axis_Requested_State": AXIS_STATE_IDLE})
+    a.handle("Set_Axis_State", {"Axis_Requested_State": AxisState.IDLE})
     assert not a.torque_enabled
 
 
@@ -182,7 +182,7 @@ def test_unarmed_axes_are_braked_in_the_plant():
     # base and elbow armed in torque mode, shoulder in closed loop but position mode
     closed_loop_torque(axes[0])
     closed_loop_torque(axes[2])
-    axes[1].handle("Set_Axis_State", {"Axis_Requested_State": AXIS_STATE_CLOSED_LOOP})
+    axes[1].handle("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
     enabled = np.array([a.torque_enabled for a in axes])
     np.testing.assert_array_equal(enabled, [True, False, True])
     g = gravity(plant)
@@ -207,13 +207,13 @@ def test_estop_latches_until_clear_errors():
     a.handle("Set_Input_Torque", {"Input_Torque": 0.2})
     assert a.torque_enabled
     assert a.handle("Estop", {})
-    assert a.error == AXIS_ERROR_ESTOP_REQUESTED == 0x02000000  # ODriveError of firmware 0.6
-    assert a.state == AXIS_STATE_IDLE and a.input_torque == 0.0 and not a.torque_enabled
-    assert not a.handle("Set_Axis_State", {"Axis_Requested_State": AXIS_STATE_CLOSED_LOOP})
-    assert a.state == AXIS_STATE_IDLE and not a.torque_enabled
+    assert a.error == AxisError.ESTOP_REQUESTED == 0x02000000  # ODriveError of firmware 0.6
+    assert a.state == AxisState.IDLE and a.input_torque == 0.0 and not a.torque_enabled
+    assert not a.handle("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
+    assert a.state == AxisState.IDLE and not a.torque_enabled
     assert a.handle("Clear_Errors", {})
     assert a.error == 0
-    assert a.handle("Set_Axis_State", {"Axis_Requested_State": AXIS_STATE_CLOSED_LOOP})
+    assert a.handle("Set_Axis_State", {"Axis_Requested_State": AxisState.CLOSED_LOOP_CONTROL})
     assert a.torque_enabled
 
 

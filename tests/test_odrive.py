@@ -17,8 +17,7 @@ from pathlib import Path
 import cantools
 import pytest
 
-from firmware_sim.odrive import (AXIS_ERROR_ESTOP_REQUESTED, AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, AxisError, AxisState,
-                                 ControlMode, InputMode)
+from firmware_sim.odrive import AxisError, AxisState, ControlMode, InputMode
 from hil.emulator.axis import CYCLIC, Axis, AxisConfig
 from hil.errors import DecodeError
 from hil.protocol.codec import DriveCodec, resolve_drive_db
@@ -286,8 +285,8 @@ def test_estop_from_the_client(odb, dc):
     out = d.rx(*c.frame("Estop"))
     hb = c.read(out[0], choices=True)[1]
     assert hb["Axis_Error"] == "ESTOP_REQUESTED" and str(hb["Axis_State"]) == "IDLE"
-    assert ax.error == AXIS_ERROR_ESTOP_REQUESTED == 0x02000000
-    assert AXIS_ERROR_WATCHDOG_TIMER_EXPIRED == 0x01000000
+    assert ax.error == AxisError.ESTOP_REQUESTED == 0x02000000
+    assert AxisError.WATCHDOG_TIMER_EXPIRED == 0x01000000
 
 
 # ------------------------------------------------------------ the controller
@@ -415,7 +414,7 @@ def test_watchdog():
     ax = armed(ControlMode.TORQUE_CONTROL, AxisConfig(enable_watchdog=True, watchdog_timeout=0.05))
     assert not ax.tick(0.0)
     assert not ax.tick(0.05)
-    assert ax.tick(0.0501) and not ax.armed and ax.error == AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
+    assert ax.tick(0.0501) and not ax.armed and ax.error == AxisError.WATCHDOG_TIMER_EXPIRED
     assert not ax.handle("Set_Axis_State", {"Axis_Requested_State": 8})  # refused
     assert ax.handle("Clear_Errors", {"Identify": 0}) and ax.error == 0
     assert ax.handle("Set_Axis_State", {"Axis_Requested_State": 8})

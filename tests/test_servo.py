@@ -11,8 +11,7 @@ import math
 import pytest
 
 from firmware_sim.dob import DobState, dob_estimate, dob_update
-from firmware_sim.odrive import (AXIS_STATE_CLOSED_LOOP, AXIS_STATE_IDLE, CONTROL_MODE_TORQUE,
-                                 INPUT_MODE_PASSTHROUGH, SHUTDOWN_COMMANDS, Bringup, ClearErrors, Heartbeat,
+from firmware_sim.odrive import (SHUTDOWN_COMMANDS, AxisState, Bringup, ClearErrors, ControlMode, Heartbeat, InputMode,
                                  Phase, SetAxisState, SetControllerMode, SetInputTorque)
 from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from_encoder, motor_torque,
                                 servo_step)
@@ -212,8 +211,8 @@ def test_motor_torque_gear_and_direction():
 
 
 # ------------------------------------------------------------------ ODrive bring-up
-HB_CL = Heartbeat(axis_error=0, axis_state=AXIS_STATE_CLOSED_LOOP)
-HB_IDLE = Heartbeat(axis_error=0, axis_state=AXIS_STATE_IDLE)
+HB_CL = Heartbeat(axis_error=0, axis_state=AxisState.CLOSED_LOOP_CONTROL)
+HB_IDLE = Heartbeat(axis_error=0, axis_state=AxisState.IDLE)
 
 
 def requested(now=1.0) -> Bringup:
@@ -230,7 +229,7 @@ def test_waits_for_first_heartbeat():
 
 def test_first_heartbeat_sends_bringup_commands_in_order():
     b, cmds = Bringup().step(HB_IDLE, 1.0, 2.0)
-    assert CONTROL_MODE_TORQUE == 1 and INPUT_MODE_PASSTHROUGH == 1 and AXIS_STATE_CLOSED_LOOP == 8
+    assert ControlMode.TORQUE_CONTROL == 1 and InputMode.PASSTHROUGH == 1 and AxisState.CLOSED_LOOP_CONTROL == 8
     assert cmds == [ClearErrors(), SetControllerMode(1, 1), SetInputTorque(0.0), SetAxisState(8)]
     assert b.phase is Phase.REQUESTED and not b.torque_allowed
 
@@ -247,7 +246,7 @@ def test_closed_loop_heartbeat_runs():
 
 def test_closed_loop_with_error_does_not_run():
     b = requested()
-    b, _ = b.step(Heartbeat(axis_error=0x800, axis_state=AXIS_STATE_CLOSED_LOOP), 1.1, 2.0)
+    b, _ = b.step(Heartbeat(axis_error=0x800, axis_state=AxisState.CLOSED_LOOP_CONTROL), 1.1, 2.0)
     assert b.phase is not Phase.RUNNING and not b.torque_allowed
 
 
@@ -255,32 +254,32 @@ def test_timeout_faults_and_idles():
     b = requested(now=1.0)
     b, cmds = b.step(HB_IDLE, 3.5, 2.0)
     assert b.phase is Phase.FAULT and not b.torque_allowed
-    assert cmds == [SetAxisState(AXIS_STATE_IDLE)]
+    assert cmds == [SetAxisState(AxisState.IDLE)]
     assert b.reason
 
 
 def test_error_faults_and_idles():
     b = requested(now=1.0)
-    b, cmds = b.step(Heartbeat(axis_error=0x40, axis_state=AXIS_STATE_IDLE), 3.5, 2.0)
+    b, cmds = b.step(Heartbeat(axis_error=0x40, axis_state=AxisState.IDLE), 3.5, 2.0)
     assert b.phase is Phase.FAULT and not b.torque_allowed
-    assert cmds == [SetAxisState(AXIS_STATE_IDLE)]
+    assert cmds == [SetAxisState(AxisState.IDLE)]
     assert "0x40" in b.reason
     # a fault is terminal: a good heartbeat later does not re-enable torque
     b, cmds = b.step(HB_CL, 4.0, 2.0)
     assert b.phase is Phase.FAULT and cmds == [] and not b.torque_allowed
 
 
-@pytest.mark.parametrize("hb", [Heartbeat(axis_error=0x800, axis_state=AXIS_STATE_CLOSED_LOOP),
-                                Heartbeat(axis_error=0x800, axis_state=AXIS_STATE_IDLE),
-                                Heartbeat(axis_error=0, axis_state=AXIS_STATE_IDLE)])
+@pytest.mark.parametrize("hb", [Heartbeat(axis_error=0x800, axis_state=AxisState.CLOSED_LOOP_CONTROL),
+                                Heartbeat(axis_error=0x800, axis_state=AxisState.IDLE),
+                                Heartbeat(axis_error=0, axis_state=AxisState.IDLE)])
 def test_running_axis_error_faults_with_zero_torque_and_idle(hb):
     b = requested()
     b, _ = b.step(HB_CL, 1.1, 2.0)
     assert b.torque_allowed
     b, cmds = b.step(hb, 1.2, 2.0)
     assert b.phase is Phase.FAULT and not b.torque_allowed
-    assert cmds == [SetInputTorque(0.0), SetAxisState(AXIS_STATE_IDLE)]
+    assert cmds == [SetInputTorque(0.0), SetAxisState(AxisState.IDLE)]
 
 
 def test_shutdown_commands():
-    assert SHUTDOWN_COMMANDS == (SetInputTorque(0.0), SetAxisState(AXIS_STATE_IDLE))
+    assert SHUTDOWN_COMMANDS == (SetInputTorque(0.0), SetAxisState(AxisState.IDLE))

@@ -119,7 +119,6 @@ class Axis:
         self.input_pos = self.input_vel = 0.0
         self.input_torque = 0.0  # N m, motor side
         self.torque_seen = False  # a Set_Input_Torque arrived (the caller resets it)
-        self.input_seen = False  # any Set_Input_Pos/Vel/Torque arrived (the caller resets it)
         # controller state
         self.pos_setpoint = self.vel_setpoint = self.torque_setpoint = 0.0
         self.vel_integrator_torque = 0.0
@@ -174,14 +173,12 @@ class Axis:
             self._control_mode_updated()
         elif cmd == "Set_Input_Torque":
             self.input_torque = float(sig["Input_Torque"])
-            self.torque_seen = self.input_seen = True
+            self.torque_seen = True
         elif cmd == "Set_Input_Vel":
             self.input_vel, self.input_torque = float(sig["Input_Vel"]), float(sig["Input_Torque_FF"])
-            self.input_seen = True
         elif cmd == "Set_Input_Pos":
             self.input_pos = float(sig["Input_Pos"])
             self.input_vel, self.input_torque = float(sig["Vel_FF"]), float(sig["Torque_FF"])
-            self.input_seen = True
         elif cmd == "Set_Limits":
             self.vel_limit, self.current_lim = float(sig["Velocity_Limit"]), float(sig["Current_Limit"])
         elif cmd == "Set_Pos_Gain":

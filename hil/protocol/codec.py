@@ -36,10 +36,6 @@ PER_JOINT = ("AccRef", "JointState")
 GROUPED = {"MonitorJoint": 7, "SimTruth": 5}  # joints per frame: slot i of group g is joint g * size + i
 
 
-def group_of(base: str, joint: int) -> tuple[int, int]:
-    """(group, slot) of a joint in a grouped message."""
-    return divmod(joint, GROUPED[base])
-
 CAN_CLASSIC_MAX = 8
 
 
@@ -422,27 +418,6 @@ class DriveCodec(_Codec):
 
     def set_input_torque(self, node: int, torque_nm: float) -> can.Message:
         return self._axis(node, "Set_Input_Torque", {"Input_Torque": torque_nm})
-
-    def set_input_vel(self, node: int, vel_rev_s: float, torque_ff_nm: float = 0.0) -> can.Message:
-        return self._axis(node, "Set_Input_Vel", {"Input_Vel": vel_rev_s, "Input_Torque_FF": torque_ff_nm})
-
-    def set_input_pos(self, node: int, pos_rev: float, vel_ff_rev_s: float = 0.0,
-                      torque_ff_nm: float = 0.0) -> can.Message:
-        """Vel_FF and Torque_FF travel as int16 in units of 0.001 (saturating at +-32.767)."""
-        return self._axis(node, "Set_Input_Pos",
-                          {"Input_Pos": pos_rev, "Vel_FF": vel_ff_rev_s, "Torque_FF": torque_ff_nm})
-
-    def set_limits(self, node: int, vel_limit_rev_s: float, current_limit_a: float) -> can.Message:
-        return self._axis(node, "Set_Limits", {"Velocity_Limit": vel_limit_rev_s, "Current_Limit": current_limit_a})
-
-    def set_pos_gain(self, node: int, pos_gain: float) -> can.Message:
-        return self._axis(node, "Set_Pos_Gain", {"Pos_Gain": pos_gain})
-
-    def set_vel_gains(self, node: int, vel_gain: float, vel_integrator_gain: float) -> can.Message:
-        return self._axis(node, "Set_Vel_Gains", {"Vel_Gain": vel_gain, "Vel_Integrator_Gain": vel_integrator_gain})
-
-    def set_absolute_position(self, node: int, pos_rev: float) -> can.Message:
-        return self._axis(node, "Set_Absolute_Position", {"Position": pos_rev})
 
     def clear_errors(self, node: int) -> can.Message:
         return self._axis(node, "Clear_Errors", {"Identify": 0})
