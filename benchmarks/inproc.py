@@ -11,7 +11,8 @@ For each repeat, alternating so both see the same machine load:
   (start-up not counted), in a private network namespace where `unshare -n` works.
 
 Then, once: where an in-process cycle's time goes (the cores' on_frame + poll, the
-recorder, the engine's delivery; instrumented, so a little slower than the clean run), the
+hand-off to the recorder's process, the engine's delivery; instrumented, so a little slower
+than the clean run) and the recorder process's own load per cycle (on the other core), the
 pure cores alone (plant step, control law, servo steps: no frames), and python-can's
 `virtual` interface against the engine's direct delivery, per frame.
 """
@@ -32,6 +33,7 @@ import netns
 from lockstep import bench_run  # the multi-process lockstep rate, as lockstep.py measures it
 
 from hil import config
+from hil.recorder.core import RecorderCore
 from hil.runtime.inproc import InprocEngine
 from hil.runtime.spec import BenchSpec
 
@@ -73,15 +75,22 @@ def breakdown(scenario: str, duration: float, out: Path) -> dict:
     # the plant step inside the emulator's poll, counted apart
     timed(eng.emulator.plant, "step", "emulator: plant step")
     orig_run = eng.run
+    handed: list[tuple[str, can.Message]] = []
 
     def run():
-        # the recorder exists once run() starts: wrap its record there
+        # the recorder exists once run() starts: wrap its hand-off there
         orig_rec = InprocEngine._deliver
 
         def deliver(self):
-            if "recorder" not in spent:
-                timed(self.recorder.rec, "record", "recorder")
-                spent["recorder"] = 0.0
+            if "recorder: hand-off" not in spent:
+                timed(self.recorder, "record", "recorder: hand-off")
+                spent["recorder: hand-off"] = 0.0
+                record = self.recorder.record
+
+                def keep(bus, msg):  # kept to write again (no frame is changed once sent)
+                    handed.append((bus, msg))
+                    record(bus, msg)
+                self.recorder.record = keep
             orig_rec(self)
         InprocEngine._deliver = deliver
         try:
@@ -97,6 +106,13 @@ def breakdown(scenario: str, duration: float, out: Path) -> dict:
     out_us["engine: delivery, timers"] = round(1e6 * total / n - sum(
         v for k, v in out_us.items() if k != "emulator: plant step") - out_us["emulator: plant step"], 1)
     out_us["total"] = round(1e6 * total / n, 1)
+    # the recorder process's load, apart: the same frames written again, here
+    rec = RecorderCore(eng.spec, out / f"{scenario}-rewrite.mcap")
+    t = clock()
+    for bus, msg in handed:
+        rec.rec.record(bus, msg)
+    out_us["recorder process: writing (on its own core)"] = round(1e6 * (clock() - t) / n, 1)
+    rec.finalize()
     return out_us
 
 

@@ -63,3 +63,48 @@ def test_inproc_and_processes_give_the_same_frames_per_id(tmp_path, scenario):
     for key in sorted(procs):
         assert procs[key] == inproc[key], (key, len(procs[key]), len(inproc[key]))
     assert len(procs[("/can/control", SIM_TICK)]) > 1000  # the run is really there
+
+
+def _events(path: Path) -> list[dict]:
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary() is not None  # finalized: summary and index written
+        return [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/events"])]
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "kill -9"])
+def test_an_inproc_run_stopped_midway_leaves_a_finalized_log(bench, tmp_path, how):
+    """Ctrl-C (SIGINT to the whole group, as a terminal sends it), or kill -9 of the engine
+    alone: the recorder's process writes what it was sent, finalizes the file and exits."""
+    import os
+    import signal
+    import time
+
+    b = bench("up", "paper-fig15", "--engine", "inproc", "--lockstep", "--duration", "600",
+              "--out", str(tmp_path))
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob("*.mcap")) and time.monotonic() < deadline and b.p.poll() is None:
+        time.sleep(0.2)
+    time.sleep(2.0)  # well into the cycles (600 s of them take minutes)
+    assert b.p.poll() is None, b.p.stderr.read()
+    if how == "ctrl-c":
+        b.signal(signal.SIGINT)
+    else:
+        os.kill(b.p.pid, signal.SIGKILL)
+    b.p.wait(timeout=30)
+    deadline = time.monotonic() + 60  # the recorder's process, its own group member, ends too
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(b.p.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail("a process of the run outlived it")
+    (path,) = tmp_path.glob("*.mcap")
+    stop = [e for e in _events(path) if e["event"] == "stop"]
+    assert len(stop) == 1
+    if how == "ctrl-c":
+        assert b.p.returncode != 0 and "interrupted" in stop[0]["reason"]
+    else:
+        assert "ended without stopping" in stop[0]["reason"]

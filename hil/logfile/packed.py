@@ -23,30 +23,39 @@ PACKED_BATCH = 65536  # large: a batch fills (most of) a chunk, so analysis open
 
 
 class PackedBatch:
-    """A bus's frames gathered, per frame id, for the columnar `/hil/packed/<bus>` channel."""
+    """A bus's frames gathered, per frame id, for the columnar `/hil/packed/<bus>` channel.
+    A writer appends to the block of a frame's kind (`block`, looked up once per kind) and
+    counts the frame in `n`; `take` empties the blocks in place, so a block stays valid."""
 
     def __init__(self):
         self.blocks: dict[tuple[int, int, int], tuple[array, bytearray]] = {}
         self.n = 0
-        self.t_last = 0
+
+    def block(self, frame_id: int, flags: int, length: int) -> tuple[array, bytearray]:
+        """(log times, payloads) of one kind of frame: append a frame's time and its bytes."""
+        key = (frame_id, flags, length)
+        if key not in self.blocks:
+            self.blocks[key] = (array("q"), bytearray())
+        return self.blocks[key]
 
     def add(self, t: int, frame_id: int, flags: int, data: bytes) -> None:
-        key = (frame_id, flags, len(data))
-        block = self.blocks.get(key)
-        if block is None:
-            block = self.blocks[key] = (array("q"), bytearray())
-        block[0].append(t)
-        block[1].extend(data)
+        ts, payload = self.block(frame_id, flags, len(data))
+        ts.append(t)
+        payload += data
         self.n += 1
-        self.t_last = t
 
     def take(self) -> tuple[int, bytes]:
-        parts = [PACKED_MAGIC, struct.pack("<I", len(self.blocks))]
-        for (fid, flags, length), (ts, payload) in self.blocks.items():
+        """(the last frame's log time, the message payload); the blocks are emptied."""
+        full = [(key, blk) for key, blk in self.blocks.items() if blk[0]]
+        parts = [PACKED_MAGIC, struct.pack("<I", len(full))]
+        t_last = 0
+        for (fid, flags, length), (ts, payload) in full:
             parts += [struct.pack("<IBBI", fid, flags, length, len(ts)), ts.tobytes(), bytes(payload)]
-        out = (self.t_last, b"".join(parts))
-        self.__init__()
-        return out
+            t_last = max(t_last, ts[-1])
+            del ts[:]
+            del payload[:]
+        self.n = 0
+        return t_last, b"".join(parts)
 
 
 def frames_from_packed(messages: list[tuple[str, memoryview]]) -> dict[str, dict[int, Frames]]:

@@ -302,18 +302,29 @@ class _Codec:
 
     def check(self, frame_id: int, data: bytes) -> _Layout:
         """The layout of a frame that passes the length and E2E checks; raises DecodeError."""
+        lay = self.layout_for(frame_id, len(data))
+        if lay.crc_byte is not None and not crc_ok(lay, data):
+            raise CrcError(f"{lay.msg.name}: CRC mismatch")
+        return lay
+
+    def layout_for(self, frame_id: int, length: int) -> _Layout:
+        """The layout of a frame of this id and payload length, whose E2E check (`crc_ok`) is
+        all that is left; raises DecodeError for an unknown id or a length the DBC refuses."""
         lay = self._by_id.get(frame_id)
         if lay is None:
             raise DecodeError(f"unknown frame id 0x{frame_id:X}")
         m = lay.msg
         if self.exact_length:
-            if len(data) != m.length:
-                raise DecodeError(f"{m.name}: length {len(data)}, DBC says {m.length}")
-        elif not lay.need <= len(data) <= CAN_CLASSIC_MAX:
-            raise DecodeError(f"{m.name}: length {len(data)}, its signals need {lay.need}..{CAN_CLASSIC_MAX}")
-        if lay.crc_byte is not None and data[lay.crc_byte] != crc8_j1850(lay.id_bytes + data[: lay.crc_byte]):
-            raise CrcError(f"{m.name}: CRC mismatch")
+            if length != m.length:
+                raise DecodeError(f"{m.name}: length {length}, DBC says {m.length}")
+        elif not lay.need <= length <= CAN_CLASSIC_MAX:
+            raise DecodeError(f"{m.name}: length {length}, its signals need {lay.need}..{CAN_CLASSIC_MAX}")
         return lay
+
+
+def crc_ok(lay: _Layout, data: bytes) -> bool:
+    """The frame's E2E CRC byte matches (a layout with a CRC, of a checked length)."""
+    return data[lay.crc_byte] == crc8_j1850(lay.id_bytes + data[: lay.crc_byte])
 
 
 class ControlCodec(_Codec):

@@ -46,7 +46,7 @@ from hil.logfile.names import (
     raw_topic,
 )
 from hil.logfile.packed import PACKED_BATCH, PACKED_ENCODING, PACKED_LAYOUT, PackedBatch
-from hil.protocol.codec import _Codec, dbc_text
+from hil.protocol.codec import _Codec, crc_ok, dbc_text
 from hil.runtime.spec import BenchSpec
 
 
@@ -151,7 +151,9 @@ class MCAPRecorder(can.Listener):
         return foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._ctx).base
 
     def record(self, bus_name: str, msg: can.Message) -> None:
-        self.record_frame(bus_name, *frame_of(msg))
+        ts = msg.timestamp
+        self.record_frame(bus_name, int(ts * 1e9) if ts else time.time_ns(), msg.arbitration_id,
+                          msg.is_extended_id, msg.is_fd, msg.bitrate_switch, msg.data)
 
     def record_frame(self, bus_name: str, t: int, frame_id: int, is_extended: bool, is_fd: bool, brs: bool,
                      data: bytes) -> None:
@@ -161,22 +163,19 @@ class MCAPRecorder(can.Listener):
         route = self._routes.get(key)
         if route is None:
             route = self._routes[key] = self._route(*key)
-        st, batch, raw_log, head, flags, check, dec = route
+        st, batch, (ts, payload), raw_log, head, lay, dec = route
         st.frames += 1
-        batch.add(t, frame_id, flags, data)
+        ts.append(t)
+        payload += data
+        batch.n += 1
         if batch.n >= PACKED_BATCH:
             self._flush_packed(bus_name)
         raw_log((head + ",".join([BYTE_TEXT[b] for b in data]) + "]}").encode(), log_time=t)
-        try:
-            lay = check(frame_id, data)
-        except DecodeError as exc:
-            codec = self.codecs[bus_name]
-            if "unknown frame id" in str(exc):
-                st.unknown += 1
-            elif not data and getattr(codec, "request_of", None) and codec.request_of(frame_id, data):
-                st.requests += 1
-            else:
-                st.corrupt += 1
+        if dec is None:  # a kind of frame that never decodes: counted as its route says
+            setattr(st, lay, getattr(st, lay) + 1)
+            return
+        if lay.crc_byte is not None and not crc_ok(lay, data):
+            st.corrupt += 1
             return
         values = lay.fast.values(data)
         chan_log, tmpl, tick_at = dec
@@ -185,13 +184,24 @@ class MCAPRecorder(can.Listener):
             self.last_tick = int(values[tick_at])
 
     def _route(self, bus_name: str, frame_id: int, is_extended: bool, is_fd: bool, brs: bool, n: int) -> tuple:
-        """Everything `record_frame` needs for one kind of frame, looked up once."""
+        """Everything `record_frame` needs for one kind of frame, looked up once: its stats,
+        packed block, raw channel and JSON head, and its layout and decoded channel; or, for
+        a kind that never decodes (unknown id, wrong length, a request), the stat it counts in."""
         head = '{"id":%d,"is_extended":%s,"is_fd":%s,"dlc":%d,"data":[' % (
             frame_id, "true" if is_extended else "false", "true" if is_fd else "false", n)
-        dec = self._dec.get((bus_name, frame_id))
-        return (self.stats[bus_name], self._batch[bus_name], self._raw[bus_name].log, head,
-                is_extended | is_fd << 1 | brs << 2, self.codecs[bus_name].check,
-                (dec[0].log, dec[1], dec[2]) if dec is not None else None)
+        codec, batch = self.codecs[bus_name], self._batch[bus_name]
+        block = batch.block(frame_id, is_extended | is_fd << 1 | brs << 2, n)
+        common = (self.stats[bus_name], batch, block, self._raw[bus_name].log, head)
+        if codec.lookup(frame_id) is None:
+            return (*common, "unknown", None)
+        try:
+            lay = codec.layout_for(frame_id, n)
+        except DecodeError:
+            if n == 0 and getattr(codec, "request_of", None) and codec.request_of(frame_id, b""):
+                return (*common, "requests", None)
+            return (*common, "corrupt", None)
+        chan, tmpl, tick_at = self._dec[(bus_name, frame_id)]
+        return (*common, lay, (chan.log, tmpl, tick_at))
 
     def _flush_packed(self, bus_name: str) -> None:
         if self._batch[bus_name].n:

@@ -7,9 +7,11 @@ per arbitration ID the log holds the payloads a `--engine processes --lockstep` 
 
 Delivery is direct and in memory: a frame a core sends is appended to one FIFO, and handed,
 in order, to every core whose receive filter passes its ID (as the kernel's filters do),
-after the recorder has written it. python-can's `virtual` interface would add a queue and a
-lock per receiver and a `can.Message` copy per delivery for nothing the engine needs
-(`benchmarks/inproc.py` measures both).
+and to the recorder, which writes the file in a child process on another core
+(`hil.recorder.forked`): no core listens to it, so the cores never wait for the file.
+python-can's `virtual` interface would add a queue and a lock per receiver and a
+`can.Message` copy per delivery for nothing the engine needs (`benchmarks/inproc.py`
+measures both).
 
 Virtual time: every delivered frame advances it by HOP_S, and the emulator's sample k is
 stamped no earlier than t_run + k T, so a log's times and periods read as a real run's;
@@ -28,7 +30,7 @@ from typing import Callable
 from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
 from hil.errors import HilError, NodeFault
-from hil.recorder.core import RecorderCore
+from hil.recorder.forked import ForkedRecorder
 from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
@@ -65,7 +67,7 @@ class InprocEngine:
         self.now = 0.0
         self.t_run: float | None = None
         self.t_loop = self.loop_s = 0.0  # wall clock of the cycles (first sample to last)
-        self.recorder: RecorderCore | None = None
+        self.recorder: ForkedRecorder | None = None
 
     # --------------------------------------------------------------- plumbing
     def _event(self, node: str, name: str, fields: dict) -> None:
@@ -89,11 +91,12 @@ class InprocEngine:
         core.poll(self.now)
         self._collect(core)
 
-    def _deliver(self) -> None:
-        """Every queued frame, in order, to the recorder and to each core that receives it."""
-        queue, routes, record, collect = self.queue, self.routes, self.recorder.rec.record, self._collect
+    def _deliver(self, poll: bool = True) -> None:
+        """Every queued frame, in order, to the recorder and to each core that receives it;
+        without `poll` (at a stop) the cores take the frames in but act on nothing more, so
+        the queue drains."""
+        queue, routes, record, collect = self.queue, self.routes, self.recorder.record, self._collect
         emu, T, wall0 = self.emulator, self.spec.cfg.period_s, self.wall0
-        status_at = self.recorder.next_wakeup()
         now = self.now
         while queue:
             bus, msg = queue.popleft()
@@ -103,19 +106,16 @@ class InprocEngine:
             self.now = now
             msg.timestamp = wall0 + now
             record(bus, msg)
-            if now >= status_at:
-                self._recorder_status()
-                status_at = self.recorder.next_wakeup()
             for core in routes.get((bus, msg.arbitration_id), ()):
                 core.on_frame(bus, msg)
-                core.poll(now)
+                if poll:
+                    core.poll(now)
                 collect(core)
             if self.t_run is None and emu.running:
                 self.t_run, self.t_loop = now, time.perf_counter()
 
     def _timers(self) -> None:
         """Nothing queued: advance virtual time to the next timer and run the cores due."""
-        rec = self.recorder
         wakes = [(w, c) for c in self.cores if (w := c.next_wakeup()) is not None]
         if not wakes:
             raise HilError("in-process engine: no frame queued and no timer set (a deadlock)")
@@ -123,14 +123,6 @@ class InprocEngine:
         for w, core in wakes:
             if w <= self.now:
                 self._poll(core)
-        if rec.next_wakeup() <= self.now:
-            self._recorder_status()
-
-    def _recorder_status(self) -> None:
-        rec = self.recorder
-        for bus, msg in rec.poll(self.now):
-            msg.timestamp = self.wall0 + self.now
-            rec.rec.record(bus, msg)  # no core here listens to it (no flow control in one process)
 
     def _finished(self) -> bool:
         return self.emulator.finished and self.controller.done and all(s.done for s in self.servos)
@@ -140,7 +132,7 @@ class InprocEngine:
         n = self.spec.cfg.cycles
         t_start = time.monotonic()
         self.wall0 = time.time()
-        self.recorder = RecorderCore(self.spec, self.path, {"engine": "inproc"})
+        self.recorder = ForkedRecorder(self.spec, self.path, {"engine": "inproc"})
         ok, reason = False, ""
         try:
             self._event("supervisor", "bench_started", {"mode": "lockstep", "engine": "inproc", "cycles": n})
@@ -156,7 +148,6 @@ class InprocEngine:
                     t_status = time.monotonic()
                     self.on_status({"cycle": self.emulator.k, "cycles": n,
                                     "rate": self.emulator.k / (t_status - t_start)})
-            self.loop_s = time.perf_counter() - self.t_loop  # the cycles alone, without set-up
             ok, reason = True, "complete"
             self._event("supervisor", "bench_complete", {"cycles": n})
         except NodeFault as f:
@@ -171,7 +162,9 @@ class InprocEngine:
             self._event("supervisor", "stop", {"category": int(cat), "category_name": cat.describe(),
                                                "reason": reason, "t_detect_ns": int((self.wall0 + self.now) * 1e9)})
             self._stop()
-        stats = {"frames": {b: s.frames for b, s in self.recorder.rec.stats.items()}}
+        if ok:  # the cycles until their log is complete, without set-up
+            self.loop_s = time.perf_counter() - self.t_loop
+        stats = self.recorder.stats
         done = min([self.controller.k + 1, *(s.k for s in self.servos)])
         return RunResult(self.path, ok, reason, done, n, time.monotonic() - t_start, self.events, stats)
 
@@ -182,6 +175,6 @@ class InprocEngine:
             for s in reversed(self.servos):
                 s.shutdown()
                 self._collect(s)
-            self._deliver()
+            self._deliver(poll=False)
         finally:
             self.recorder.finalize()
