@@ -246,3 +246,29 @@ def test_emulator_skip_integrates_missed_periods_and_says_which():
     emu.skip(9)
     assert emu.k == 9 and emu.skipped == 4 and emu.events == [("skipped", {"cycle": 5, "count": 4})]
     assert emu.take() == []  # no stale sample is sent
+
+
+def test_emulator_withholds_a_dropped_out_encoder_and_leaves_its_loss_to_the_servo():
+    cfg, _ = config.load("fault-encoder-dropout")
+    (f,) = cfg.faults
+    cfg.faults = [f.model_copy(update={"at_cycle": 1})]
+    sp = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=True)
+    emu = EmulatorCore(sp)
+    arm(sp, emu, 0.0)
+    emu.take()
+    for j in sp.cfg.joints:  # period 0: every axis answers; sample 1 drops the elbow's out
+        feed(emu, "drive", sp.drive.set_input_torque(j.node_id, 0.1), 1e-3)
+    names = [n for n, _ in decoded(sp.drive, [fr for fr in emu.take() if fr[0] == "drive"])]
+    dropped = sp.cfg.joints[f.joint].node_id
+    assert emu.k == 1 and f"Axis{dropped}_Get_Encoder_Estimates" not in names
+    assert names.count("Axis0_Get_Encoder_Estimates") == 1
+    assert ("fault_injected", {"kind": "encoder_dropout", "target": f"servo{f.joint}", "axis": dropped,
+                               "cycle": 1}) in emu.events
+    # the cycle goes on without the elbow's torque; the elbow's servo, without samples, times
+    # out (at half the lockstep timeout) before the controller would on its JointState
+    assert emu.pending == {j.node_id for j in sp.cfg.joints} - {dropped}
+    for j in sp.cfg.joints:
+        if j.node_id != dropped:
+            feed(emu, "drive", sp.drive.set_input_torque(j.node_id, 0.1), 2e-3)
+    assert emu.k == 2
+    assert ServoCore(sp, f.joint).input_timeout == cfg.runtime.lockstep_timeout_s / 2

@@ -1,9 +1,9 @@
 """How a faulted run stopped, from the log alone: when the fault was detected after its onset,
 and when each axis was safe.
 
-- onset: the last frame the faulted node sent before the supervisor saw it die (a servo's
-  JointState and torque, the controller's AccRef and heartbeat, the emulator's encoder
-  estimates): the log's best bound of the moment it stopped working;
+- onset: the last frame of its cycle the faulted node sent before the stop (a servo's
+  JointState, the controller's AccRef and heartbeat, the emulator's encoder estimates): the
+  log's best bound of the moment it stopped working;
 - detect_ms: the `stop` event's detection time (`t_detect_ns`) after the onset;
 - safe_ms.<joint>: the first heartbeat of the joint's drive that reports IDLE after the onset
   (torque off, brake on), after the onset. A joint whose drive never reported IDLE gets null.
@@ -29,7 +29,7 @@ def _sent_by(view, node: str, nodes: list[int]) -> list[tuple[str, str]]:
     """(bus, message) of what `node` sends."""
     if node.startswith("servo") and node[5:].isdigit() and int(node[5:]) < len(nodes):
         j = int(node[5:])
-        return [("control", f"JointState_J{j}"), ("drive", f"Axis{nodes[j]}_Set_Input_Torque")]
+        return [("control", f"JointState_J{j}")]  # its cycle's output (not its shutdown's torque frames)
     if node == "controller":
         return [("control", f"AccRef_J{j}") for j in range(len(nodes))] + [("control", "NodeStatus_0")]
     if node == "emulator":

@@ -83,8 +83,10 @@ class EmulatorCore:
         self.late = self.skipped = 0
         # injected faults of the drives (`faults:`): a stuck encoder, a drive that reports an error
         T = cfg.period_s
-        self.stuck = [(f.joint, f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)))
-                      for f in cfg.faults if f.kind == "encoder_stuck"]
+        window = {kind: [(f.joint, f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)))
+                         for f in cfg.faults if f.kind == kind] for kind in ("encoder_stuck", "encoder_dropout")}
+        self.stuck, self.dropout = window["encoder_stuck"], window["encoder_dropout"]
+        self.withheld: set[int] = set()  # axes whose estimate of this sample dropped out
         self.drive_errors = sorted(((f.joint, f.start_cycle(T), f.error) for f in cfg.faults
                                     if f.kind == "drive_error"), key=lambda e: e[1])
         self._held: dict[int, tuple[float, float]] = {}
@@ -144,10 +146,18 @@ class EmulatorCore:
         k = self.k
         for a in self.axes:
             a.torque_seen = False
-        self.pending = {a.node_id for a in self.axes if a.torque_enabled}  # the torques cycle k awaits
         s = self.plant.sample()
         dc = self.dc
+        # axes whose estimate dropped out: their servos get no sample, so no torque is due (the
+        # drive keeps its last setpoint, as ODrive does), and the cycle goes on without them
+        self.withheld = {self.axes[j].node_id for j, start, end in self.dropout if start <= k < end}
+        self.pending = {a.node_id for a in self.axes if a.torque_enabled} - self.withheld  # the torques k awaits
         for j, axis in enumerate(self.axes):
+            if axis.node_id in self.withheld:
+                if any(joint == j and start == k for joint, start, _ in self.dropout):
+                    self.events.append(("fault_injected", {"kind": "encoder_dropout", "target": f"servo{j}",
+                                                           "axis": axis.node_id, "cycle": k}))
+                continue
             pos, vel = float(s.pos_rev[j]), float(s.vel_rev_s[j])
             if self.stuck:
                 pos, vel = self._stuck(j, k, pos, vel)
@@ -198,6 +208,12 @@ class EmulatorCore:
         self.k += 1
         if self.k < self.n:  # after the last period, only once its truth is out (`finish`)
             self._apply_latched()
+
+    def stop(self) -> None:
+        """The bench stops: commands latched for the next period act now, as a drive acts on
+        a command when it comes (latching is lockstep's, to keep a period's setpoint)."""
+        self.sampled = False
+        self._apply_latched()
 
     def _apply_latched(self) -> None:
         latched, self.latched = self.latched, []
@@ -276,7 +292,6 @@ class EmulatorCore:
         if self.finished:
             self.serve(now)
             return
-        timeout = self.cfg.runtime.lockstep_timeout_s
         while True:
             if not self.sampled:
                 if self.k >= self.n:
@@ -288,7 +303,7 @@ class EmulatorCore:
                 self.send_truth()
                 self.t_wait = now
             if not self.torques_in():
-                if now >= self.t_wait + timeout:
+                if now >= self.t_wait + self.cfg.runtime.lockstep_timeout_s:
                     missing = [a.node_id for a in self.axes if a.torque_enabled and not a.torque_seen]
                     raise self._fault(f"no torque from axes {missing} (lockstep timeout)")
                 return

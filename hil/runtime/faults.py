@@ -9,8 +9,11 @@ frames and the sender's cycle in, frames out; both engines run it on every node'
 - babble: the node floods `frames_per_cycle` frames of the highest-priority 11-bit ID,
   which no DBC message has, for `duration_s`: the bus load shows it, receivers filter it.
 
-The other kinds act elsewhere: kill in the supervisor, encoder_stuck and drive_error in the
-emulated drives (`hil.emulator.core`).
+The other kinds act elsewhere: kill in the supervisor; encoder_stuck, encoder_dropout and
+drive_error in the emulated drives (`hil.emulator.core`).
+
+A kill, and an encoder dropout in lockstep (a missing input is a timeout and a fault), end
+the run: `stopping_nodes` names the node whose stop is then the expected response.
 """
 
 from __future__ import annotations
@@ -21,6 +24,14 @@ import zlib
 import can
 
 from hil.runtime.spec import BenchSpec
+
+def stopping_nodes(cfg, lockstep: bool) -> set[str]:
+    """The nodes whose fault stop a scenario's injected faults call for."""
+    out = {f.node for f in cfg.faults if f.kind == "kill"}
+    if lockstep:
+        out |= {f"servo{f.joint}" for f in cfg.faults if f.kind == "encoder_dropout"}
+    return out
+
 
 BABBLE_ID = 0x000  # wins every arbitration on the bus
 BABBLE_DATA = bytes([0xAA] * 8)

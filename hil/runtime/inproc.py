@@ -31,7 +31,7 @@ from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
 from hil.errors import HilError, NodeFault
 from hil.recorder.forked import ForkedRecorder
-from hil.runtime.faults import FaultPlan
+from hil.runtime.faults import FaultPlan, stopping_nodes
 from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
 from hil.runtime.supervisor import RunResult
@@ -133,7 +133,7 @@ class InprocEngine:
         t_start = time.monotonic()
         self.wall0 = time.time()
         self.recorder = ForkedRecorder(self.spec, self.path, {"engine": "inproc"})
-        ok, reason = False, ""
+        ok, reason, fault_node = False, "", None
         try:
             self._event("supervisor", "bench_started", {"mode": "lockstep", "engine": "inproc", "cycles": n})
             for core in self.cores:
@@ -151,7 +151,7 @@ class InprocEngine:
             ok, reason = True, "complete"
             self._event("supervisor", "bench_complete", {"cycles": n})
         except NodeFault as f:
-            reason = f"{f.node} at cycle {f.cycle}: {f.reason}"
+            reason, fault_node = f"{f.node} at cycle {f.cycle}: {f.reason}", f.node
             self._event(f.node, "fault", {"cycle": f.cycle, "message": str(f)})
             self._event("supervisor", "bench_fault", {"message": reason})
         except KeyboardInterrupt:
@@ -160,13 +160,15 @@ class InprocEngine:
         finally:
             cat = StopCategory.CONTROLLED
             self._event("supervisor", "stop", {"category": int(cat), "category_name": cat.describe(),
-                                               "reason": reason, "t_detect_ns": int((self.wall0 + self.now) * 1e9)})
+                                               "reason": reason, "fault_node": fault_node,
+                                               "t_detect_ns": int((self.wall0 + self.now) * 1e9)})
             self._stop()
         if ok:  # the cycles until their log is complete, without set-up
             self.loop_s = time.perf_counter() - self.t_loop
         stats = self.recorder.stats
         done = min([self.controller.k + 1, *(s.k for s in self.servos)])
-        return RunResult(self.path, ok, reason, done, n, time.monotonic() - t_start, self.events, stats)
+        return RunResult(self.path, ok, reason, done, n, time.monotonic() - t_start, self.events, stats,
+                         expected_stop=fault_node in stopping_nodes(self.spec.cfg, True))
 
     def _stop(self) -> None:
         """Reverse start order, as the processes engine: every servo's axis torque-free and
@@ -175,6 +177,9 @@ class InprocEngine:
             for s in reversed(self.servos):
                 s.shutdown()
                 self._collect(s)
+            self._deliver(poll=False)
+            self.emulator.stop()  # the drives act on the commands now (lockstep latches some)
+            self._collect(self.emulator)
             self._deliver(poll=False)
         finally:
             self.recorder.finalize()

@@ -195,7 +195,7 @@ class Node:
             self.run()
             return 0
         except NodeFault as f:
-            self.status.event("fault", cycle=f.cycle, message=str(f))
+            self.status.event("fault", cycle=f.cycle, message=str(f), reason=f.reason)
             raise
         finally:
             try:

@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from hil.runtime.spec import BenchSpec
 from hil.errors import HilError
+from hil.runtime.faults import stopping_nodes
+from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
@@ -189,14 +190,16 @@ class Supervisor:
             rc = p.popen.poll()
             why = None
             if rc is not None and rc != 0:
-                if rc < 0:
-                    why = f"killed by {signal.Signals(-rc).name}"
+                at = p.cycle if cycle is None else cycle
+                fault = next((e for e in reversed(self.events) if e.get("node") == p.name
+                              and e.get("event") == "fault"), None) if rc > 0 else None
+                if fault is not None:  # the node's own reason, once
+                    why = f"{p.name} faulted at cycle {at}: {fault.get('reason', fault.get('message'))}"
+                elif rc < 0:
+                    why = f"{p.name} died at cycle {at}: killed by {signal.Signals(-rc).name}"
                 else:
-                    fault = next((e for e in reversed(self.events) if e.get("node") == p.name
-                                  and e.get("event") == "fault"), None)
                     err = p.popen.stderr.read().decode(errors="replace").strip().splitlines() if p.popen.stderr else []
-                    why = fault["message"] if fault else (err[-1] if err else f"exit code {rc}")
-                why = f"{p.name} died at cycle {p.cycle if cycle is None else cycle}: {why}"
+                    why = f"{p.name} died at cycle {at}: {err[-1] if err else f'exit code {rc}'}"
             elif rc is None and now - p.last_beat > silent:
                 why = f"{p.name} silent for {now - p.last_beat:.1f} s, since its cycle {p.cycle}"
             if why:
@@ -374,7 +377,8 @@ class Supervisor:
         return RunResult(self.path, ok, self.reason, n if ok else done, n,
                          time.monotonic() - t_start, self.events,
                          (rec.finalized or {}) if rec else {},
-                         expected_stop=self.fault_proc is not None and self.fault_proc.name in self.killed)
+                         expected_stop=self.fault_proc is not None and self.fault_proc.name in
+                         stopping_nodes(self.spec.cfg, self.spec.lockstep))
 
     def _kill(self, node: str) -> None:
         """A `kill` fault: SIGKILL to the node, as a crash would end it."""

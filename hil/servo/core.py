@@ -66,7 +66,10 @@ class ServoCore:
         self.stop_at: float | None = None  # a controlled stop ends then
         self.loss_timeout = spec.cfg.runtime.loss_timeout_s
         self.t_lost: float | None = None  # lockstep: since then (its sample) the awaited AccRef is due
-        self.input_timeout = spec.cfg.runtime.lockstep_timeout_s if self.lockstep else sc.encoder_timeout_s
+        # a missing encoder estimate is a fault; in lockstep at half the lockstep timeout, so the
+        # servo, nearest the lost sample, names it before the controller (missing JointState)
+        # and the emulator (missing torque) time out on what follows from it
+        self.input_timeout = spec.cfg.runtime.lockstep_timeout_s / 2 if self.lockstep else sc.encoder_timeout_s
         self.s = ServoState()
         self.bringup = Bringup()
         self.stage = Stage.WAIT_CONTROLLER
