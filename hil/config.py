@@ -180,16 +180,17 @@ class RuntimeConfig(_Strict):
 class Fault(_Strict):
     """One injected fault, from `at_cycle` (or `at_s`) on. Where each is applied: `hil.runtime.faults`."""
 
-    kind: Literal["kill", "drop", "delay", "corrupt", "babble", "encoder_stuck", "encoder_dropout", "drive_error"]
+    kind: Literal["kill", "drop", "delay", "corrupt", "babble", "bus_off", "encoder_stuck", "encoder_dropout",
+                  "drive_error"]
     at_cycle: int | None = Field(None, ge=0)
     at_s: NonNeg | None = None
-    node: str | None = None  # kill: the node (servo<j>, controller, emulator, recorder); babble: the sender
+    node: str | None = None  # kill: the node (servo<j>, controller, emulator, recorder); babble: the sender; bus_off
     message: str | None = None  # drop, delay, corrupt: a resolved control message, e.g. AccRef_J1
     count: int = Field(1, ge=1)  # drop, delay, corrupt: that many frames of it, from the start on
     probability: Annotated[float, Field(ge=0, le=1)] | None = None  # instead: each frame, seeded
     delay_cycles: int = Field(2, ge=1)  # delay: held back this many of the sender's cycles
     joint: int | None = Field(None, ge=0)  # encoder_stuck, encoder_dropout, drive_error
-    duration_s: Pos = 0.05  # encoder_stuck, encoder_dropout, babble
+    duration_s: Pos = 0.05  # encoder_stuck, encoder_dropout, babble, bus_off
     error: int = Field(0x1, ge=1)  # drive_error: the ODrive error bits the drive raises (0x1: INITIALIZING)
     frames_per_cycle: int = Field(20, ge=1)  # babble
 
@@ -198,7 +199,7 @@ class Fault(_Strict):
         if (self.at_cycle is None) == (self.at_s is None):
             raise ValueError("faults: give one of at_cycle or at_s")
         need = {"kill": "node", "drop": "message", "delay": "message", "corrupt": "message", "babble": "node",
-                "encoder_stuck": "joint", "encoder_dropout": "joint", "drive_error": "joint"}[self.kind]
+                "bus_off": "node", "encoder_stuck": "joint", "encoder_dropout": "joint", "drive_error": "joint"}[self.kind]
         if getattr(self, need) is None:
             raise ValueError(f"faults: {self.kind} needs {need}")
         return self
@@ -230,6 +231,10 @@ class Config(_Strict):
         for f in self.faults:
             if f.joint is not None and f.joint >= n:
                 raise ValueError(f"faults: joint {f.joint}: expected 0..{n - 1}")
+            nodes = ["controller", "emulator", *(f"servo{j}" for j in range(n))]
+            if f.node is not None and f.node not in nodes + ["recorder"] * (f.kind == "kill"):
+                raise ValueError(f"faults: {f.kind} node {f.node!r}: expected one of {', '.join(nodes)}"
+                                 + (", recorder" if f.kind == "kill" else ""))
         names = [j.name for j in self.joints]
         if len(set(names)) != n:
             raise ValueError("joints: names must be unique")

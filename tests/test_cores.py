@@ -272,3 +272,36 @@ def test_emulator_withholds_a_dropped_out_encoder_and_leaves_its_loss_to_the_ser
             feed(emu, "drive", sp.drive.set_input_torque(j.node_id, 0.1), 2e-3)
     assert emu.k == 2
     assert ServoCore(sp, f.joint).input_timeout == cfg.runtime.lockstep_timeout_s / 2
+
+
+def test_servo_never_lets_a_delayed_old_acc_ref_replace_a_newer_one():
+    sp = spec()
+    s, t = running_servo(sp)
+    feed(s, "drive", encoder(sp, 0), t + T)  # cycle 0: no AccRef needed
+    feed(s, "control", sp.control.acc_ref(0, 0.5, 0), t + T)  # AccRef(0), for cycle 1
+    feed(s, "control", sp.control.acc_ref(0, 9.0, 255), t + T)  # an old one (cycle -1), late
+    assert s.out_of_order == 1 and s.acc_ref_in()
+    s.take()
+    feed(s, "drive", encoder(sp, 0), t + 2 * T)
+    js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+    assert js["Counter"] == 1 and js["AccRefStale"] == 0 and s.stale == 0
+
+
+def test_controller_lockstep_takes_up_the_cycle_every_joint_reports_after_missing_some():
+    """Back on the bus after a bus-off, the JointStates of the cycles it never heard gone: it
+    runs the cycle every joint now reports, counting the missed ones; an old copy is ignored."""
+    sp = spec()
+    c = ControllerCore(sp)
+    c.poll(0.0)
+    for j in range(3):
+        feed(c, "control", joint_state(sp, j, 0), 1e-3)
+    assert c.k == 0
+    c.take()
+    feed(c, "control", joint_state(sp, 0, 3), 4e-3)
+    feed(c, "control", joint_state(sp, 1, 3), 4e-3)
+    feed(c, "control", joint_state(sp, 2, 255), 4e-3)  # from behind (cycle -1): an old copy, not applied
+    assert c.k == 0
+    feed(c, "control", joint_state(sp, 2, 3), 4e-3)
+    acc = [(n, s["Counter"]) for n, s in decoded(sp.control, c.take()) if n.startswith("AccRef")]
+    assert c.k == 3 and c.missed == 2 and acc == [(f"AccRef_J{j}", 3) for j in range(3)]
+    assert ("resynced", {"cycle": 3, "missed": 2}) in c.events

@@ -118,3 +118,37 @@ def test_a_fault_needs_its_target_and_a_time():
         spec_with([{"kind": "kill", "at_s": 1.0}])
     with pytest.raises(ConfigError, match="at_cycle or at_s"):
         spec_with([{"kind": "kill", "node": "servo0"}])
+
+
+def test_bus_off_loses_both_ways_for_its_duration_on_the_nodes_clock_then_rejoins():
+    sp = spec_with([{"kind": "bus_off", "node": "controller", "at_cycle": 10, "duration_s": 0.5}])
+    plan = FaultPlan(sp, "controller")
+    assert FaultPlan(sp, "servo0").active is False  # only the node named
+    heard = []
+
+    class Core:
+        k = 9
+
+        def on_frame(self, bus, msg):
+            heard.append(msg)
+    core = Core()
+    now = [0.0]
+    plan.gate_inbox(core, lambda: now[0])
+    assert len(plan.outgoing(acc_refs(sp, 1), cycle=9, now=0.0)) == 1  # not yet
+    core.on_frame("control", acc_refs(sp, 1)[0][1])
+    assert len(heard) == 1
+    assert plan.outgoing(acc_refs(sp, 2), cycle=10, now=1.0) == []  # off from its cycle 10 on ...
+    core.k = 10
+    now[0] = 1.4  # ... for 0.5 s of its clock, whatever its cycles do (they stop: it hears nothing)
+    core.on_frame("control", acc_refs(sp, 1)[0][1])
+    assert len(heard) == 1 and plan.lost_off_bus == 3
+    assert plan.events[0][0] == "fault_injected" and plan.events[0][1]["target"] == "controller"
+    now[0] = 1.5
+    core.on_frame("control", acc_refs(sp, 1)[0][1])  # back on the bus
+    assert len(heard) == 2 and len(plan.outgoing(acc_refs(sp, 1), cycle=10, now=1.5)) == 1
+    assert plan.events[-1] == ("bus_rejoined", {"node": "controller", "cycle": 10, "lost": 3})
+
+
+def test_a_fault_naming_a_node_the_bench_has_not_is_refused():
+    with pytest.raises(ConfigError, match="servo7"):
+        spec_with([{"kind": "bus_off", "node": "servo7", "at_cycle": 10}])

@@ -11,6 +11,7 @@ from hil.analysis.deviation import deviation_figures
 from hil.analysis.dob import dob_figures
 from hil.analysis.faults import fault_figures
 from hil.analysis.integrity import integrity
+from hil.analysis.servo import servo_figures
 from hil.analysis.timing import cycle_time_check, timing_figures
 from hil.analysis.view import LogView
 from hil.logfile import BUS_DBC, RUN_JSON_KEYS, Log, load
@@ -44,6 +45,7 @@ def report(log: Log) -> dict:
                    "per_message": per_msg},
         "deviation": deviation,
         "dob": dob,
+        "servo": servo_figures(view),
         "events": [{k: v for k, v in e.items() if k != "t"} for e in log.events],
         "warnings": warnings,
     }

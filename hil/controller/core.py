@@ -56,7 +56,7 @@ class ControllerCore:
         self.t_wait: float | None = None
         self.cutoff: float | None = None  # realtime: the gathering of cycle `target` ends then
         self.target = -1
-        self.stale = self.corrupt = 0
+        self.stale = self.corrupt = self.missed = 0
         self.singular = False
         self.hb_counter = 0
         self.frames: list[tuple[str, can.Message]] = []
@@ -85,8 +85,12 @@ class ControllerCore:
             self.corrupt += 1  # counted, never applied
             return
         c = int(sig["Counter"])
-        # the servo's cycle, unwrapped from the 8-bit counter (its frames only move forward)
-        self.kj[j] = c if self.kj[j] < 0 else self.kj[j] + ((c - self.kj[j]) & 0xFF)
+        # the servo's cycle, unwrapped from the 8-bit counter; its frames only move forward
+        # (lost ones leave gaps), so one from behind is an old copy and is not applied
+        ahead = (c - self.kj[j]) & 0xFF
+        if self.kj[j] >= 0 and ahead > 0x80:
+            return
+        self.kj[j] = c if self.kj[j] < 0 else self.kj[j] + ahead
         self.q[j], self.qd[j], self.counter[j] = sig["Q"], sig["Qd"], c
         self.started = True
 
@@ -113,11 +117,15 @@ class ControllerCore:
         if self.t_wait is None:
             self.t_wait = now
         if self.lockstep:
-            want = (self.k + 1) & 0xFF
-            if all(c == want for c in self.counter):
-                self._step(self.k + 1, now)
+            k = self.kj[0]
+            if k > self.k and all(kj == k for kj in self.kj):  # every joint reported cycle k
+                if k > self.k + 1:  # cycles this controller never heard (off the bus, frames lost)
+                    self.missed += k - self.k - 1
+                    self.events.append(("resynced", {"cycle": k, "missed": k - self.k - 1}))
+                self._step(k, now)
             elif now >= self.t_wait + self.cfg.runtime.lockstep_timeout_s:
-                late = [j for j in range(self.n) if self.counter[j] != want]
+                want = self.k + 1
+                late = [j for j in range(self.n) if self.kj[j] != want]
                 raise NodeFault(self.name, self.k + 1, f"no JointState({self.k + 1}) from joints {late} "
                                 "(lockstep timeout)")
             return
@@ -158,4 +166,4 @@ class ControllerCore:
     def status(self) -> dict:
         return {"state": "done" if self.done else ("run" if self.started else "waiting"),
                 "cycle": self.k + 1 if not self.done else self.cfg.cycles, "stale": self.stale,
-                "corrupt": self.corrupt}
+                "corrupt": self.corrupt, "missed": self.missed}

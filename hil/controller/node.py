@@ -21,6 +21,7 @@ class ControllerNode(Node):
     def configure(self) -> None:
         self.core = ControllerCore(self.spec)
         self.plan = FaultPlan(self.spec, self.name)
+        self.plan.gate_inbox(self.core, self.clock.now)
         self.bus = self.spec.open("control", self.core.subscriptions["control"])
         self._buses.append(self.bus)
 

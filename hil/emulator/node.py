@@ -38,6 +38,7 @@ class EmulatorNode(Node):
         self.core = EmulatorCore(self.spec, self.free_run)
         self.core.flow_window = RECORDER_WINDOW
         self.plan = FaultPlan(self.spec, self.name)
+        self.plan.gate_inbox(self.core, self.clock.now)
         if self.forever:
             self.core.n = 2 ** 62
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}

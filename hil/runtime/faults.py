@@ -6,6 +6,8 @@ frames and the sender's cycle in, frames out; both engines run it on every node'
 - delay: they reach it `delay_cycles` of the sender's cycles late;
 - corrupt: they get their first byte inverted, so their E2E CRC fails: a receiver must count
   them and never apply them;
+- bus_off: the node falls off the bus for `duration_s` of its clock, from its cycle on:
+  what it sends is lost and it hears nothing (`gate_inbox`); then it rejoins;
 - babble: the node floods `frames_per_cycle` frames of the highest-priority 11-bit ID,
   which no DBC message has, for `duration_s`: the bus load shows it, receivers filter it.
 
@@ -50,10 +52,50 @@ class FaultPlan:
                        for f in cfg.faults if f.kind == "babble" and f.node == node]
         self.rng = random.Random(cfg.seed * 1_000_003 + zlib.crc32(node.encode()))
         self._babbled = -1
-        self.active = bool(self.hits or self.babble)
+        self.node = node
+        # bus_off: (start cycle, seconds) windows, from the node's cycle on, timed on its clock
+        # (its cycles stop while it hears nothing)
+        self.off = sorted((f.start_cycle(T), f.duration_s) for f in cfg.faults if f.kind == "bus_off" and f.node == node)
+        self._off_until: float | None = None
+        self.lost_off_bus = 0  # frames it could not send, or never heard, while off the bus
+        self.events: list[tuple[str, dict]] = []
+        self.active = bool(self.hits or self.babble or self.off)
 
-    def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int) -> list[tuple[str, can.Message]]:
-        """What goes on the bus instead of `frames`, sent at the sender's `cycle`."""
+    def off_bus(self, cycle: int, now: float) -> bool:
+        """The node is off the bus (bus_off): its frames are lost both ways."""
+        if self._off_until is None:
+            if not self.off or cycle < self.off[0][0]:
+                return False
+            _, duration = self.off.pop(0)
+            self._off_until = now + duration
+            self.events.append(("fault_injected", {"kind": "bus_off", "target": self.node, "cycle": cycle,
+                                                   "duration_s": duration}))
+        if now < self._off_until:
+            return True
+        self._off_until = None
+        self.events.append(("bus_rejoined", {"node": self.node, "cycle": cycle, "lost": self.lost_off_bus}))
+        return self.off_bus(cycle, now)
+
+    def gate_inbox(self, core, now) -> None:
+        """With a bus_off fault, `core.on_frame` hears nothing while the node is off the bus
+        (`now()`: the runner's clock)."""
+        if not self.off:
+            return
+        on_frame = core.on_frame
+
+        def gated(bus: str, msg: can.Message) -> None:
+            if self.off_bus(core.k, now()):
+                self.lost_off_bus += 1
+            else:
+                on_frame(bus, msg)
+        core.on_frame = gated
+
+    def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int,
+                 now: float = 0.0) -> list[tuple[str, can.Message]]:
+        """What goes on the bus instead of `frames`, sent at the sender's `cycle` at `now`."""
+        if self.off and frames and self.off_bus(cycle, now):
+            self.lost_off_bus += len(frames)
+            return []
         if self.hits:
             out = []
             for frame in frames:

@@ -57,6 +57,8 @@ class InprocEngine:
         if any(f.kind == "kill" for f in spec.cfg.faults):
             raise HilError("a kill fault needs --engine processes: one process a node, to kill")
         self.plans = {c.name: FaultPlan(spec, c.name) for c in self.cores}
+        for core in self.cores:
+            self.plans[core.name].gate_inbox(core, lambda: self.now)
         self.routes: dict[tuple[str, int], list] = {}
         for core in self.cores:
             for bus, ids in core.subscriptions.items():
@@ -79,13 +81,14 @@ class InprocEngine:
         out = core.take()
         plan = self.plans[core.name]
         if plan.active:
-            out = plan.outgoing(out, core.k)
+            out = plan.outgoing(out, core.k, self.now)
         if out:
             self.queue.extend(out)
-        if core.events:
-            for name, fields in core.events:
-                self._event(core.name, name, fields)
-            core.events.clear()
+        if core.events or plan.events:
+            for events in (core.events, plan.events):
+                for name, fields in events:
+                    self._event(core.name, name, fields)
+                events.clear()
 
     def _poll(self, core) -> None:
         core.poll(self.now)

@@ -160,12 +160,13 @@ class Node:
         report its events."""
         frames = core.take()
         if plan is not None and plan.active:
-            frames = plan.outgoing(frames, core.k)
+            frames = plan.outgoing(frames, core.k, self.clock.now())
         for bus, msg in frames:
             buses[bus].send(msg)
-        for name, fields in core.events:
-            self.status.event(name, **fields)
-        core.events.clear()
+        for events in (core.events, plan.events if plan is not None else []):
+            for name, fields in events:
+                self.status.event(name, **fields)
+            events.clear()
         self.cycle = max(core.k, 0)
 
     def shutdown(self) -> None:

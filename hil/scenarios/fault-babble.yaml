@@ -12,3 +12,4 @@ limits:
   - {key: "frames.lost", op: "==", value: 0}
   - {key: "frames.corrupt", op: "==", value: 0}
   - {key: "deviation.joint.*.final", op: "<=", value: 1.0e-4}
+  - {key: "servo.*.acc_ref_stale", op: "==", value: 0}

@@ -12,3 +12,5 @@ limits:
   - {key: "frames.lost", op: "==", value: 0}
   - {key: "deviation.joint.*.final", op: "<=", value: 1.0e-4}
   - {key: "deviation.joint.*.max", op: "<=", value: 1.0e-3}
+  - {key: "servo.shoulder.acc_ref_stale", op: "==", value: 3}
+  - {key: "servo.*.holding", op: "==", value: 0}

@@ -83,7 +83,7 @@ class ServoCore:
         self.t_poll = 0.0
         self.holding = False
         self.loop_lat: list[float] = []  # encoder(k-1) -> AccRef(k-1), s, since last taken
-        self.stale = self.late = self.corrupt = 0
+        self.stale = self.late = self.corrupt = self.out_of_order = 0
         self.status_counter = 0
         self.frames: list[tuple[str, can.Message]] = []
         self.events: list[tuple[str, dict]] = []
@@ -118,7 +118,11 @@ class ServoCore:
             except DecodeError:
                 self.corrupt += 1  # counted, never applied
                 return
-            self.acc_ref = (int(sig["Counter"]), float(sig["AccRef"]), bool(sig["Hold"]), msg.timestamp)
+            c = int(sig["Counter"])
+            if 0 < (self.k - 1 - c) & 0xFF < 0x80:  # older than the next cycle needs (delayed on
+                self.out_of_order += 1  # the way): never applied, nor let to replace a newer one
+                return
+            self.acc_ref = (c, float(sig["AccRef"]), bool(sig["Hold"]), msg.timestamp)
         elif fid == self.id_ctl:
             try:
                 self.cc.check(fid, msg.data)
@@ -293,7 +297,7 @@ class ServoCore:
         lat = sorted(self.loop_lat) or [0.0]
         self.loop_lat.clear()
         return {"state": "done" if self.done else state, "cycle": self.k, "stale": self.stale,
-                "late": self.late, "corrupt": self.corrupt,
+                "late": self.late, "corrupt": self.corrupt, "out_of_order": self.out_of_order,
                 "lat_p50_ms": round(1e3 * lat[len(lat) // 2], 3), "lat_max_ms": round(1e3 * lat[-1], 3)}
 
     def shutdown(self) -> None:

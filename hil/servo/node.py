@@ -23,6 +23,7 @@ class ServoNode(Node):
         self.spec = spec
         self.core = ServoCore(spec, joint)
         self.plan = FaultPlan(spec, self.name)
+        self.plan.gate_inbox(self.core, self.clock.now)
 
     def configure(self) -> None:
         subs = self.core.subscriptions
