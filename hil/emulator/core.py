@@ -81,7 +81,7 @@ class EmulatorCore:
         self.checkpoint = -1
         self.at_checkpoint = self.waiting_recorder = False
         self.late = self.skipped = 0
-        # injected faults of the drives (`faults:`): a stuck encoder, a drive that reports an error
+        # injected faults of the drives (`faults:`): a stuck or dropped-out encoder, a drive error
         T = cfg.period_s
         window = {kind: [(f.joint, f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)))
                          for f in cfg.faults if f.kind == kind] for kind in ("encoder_stuck", "encoder_dropout")}

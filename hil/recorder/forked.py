@@ -68,8 +68,8 @@ class ForkedRecorder:
     def __init__(self, spec: BenchSpec, path: Path, metadata: dict):
         ctx = multiprocessing.get_context("fork")  # the spec as it is, nothing re-imported
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, self._conn, spec, path, metadata), name="hil-recorder",
-                                 daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(child, self._conn, spec, path, metadata),
+                                 name="hil-recorder", daemon=True)
         self._proc.start()
         child.close()
         self._items: list[tuple] = []

@@ -27,6 +27,7 @@ import can
 
 from hil.runtime.spec import BenchSpec
 
+
 def stopping_nodes(cfg, lockstep: bool) -> set[str]:
     """The nodes whose fault stop a scenario's injected faults call for."""
     out = {f.node for f in cfg.faults if f.kind == "kill"}
