@@ -81,7 +81,7 @@ def breakdown(scenario: str, duration: float, out: Path) -> dict:
         # the recorder exists once run() starts: wrap its hand-off there
         orig_rec = InprocEngine._deliver
 
-        def deliver(self):
+        def deliver(self, *a, **kw):
             if "recorder: hand-off" not in spent:
                 timed(self.recorder, "record", "recorder: hand-off")
                 spent["recorder: hand-off"] = 0.0
@@ -91,7 +91,7 @@ def breakdown(scenario: str, duration: float, out: Path) -> dict:
                     handed.append((bus, msg))
                     record(bus, msg)
                 self.recorder.record = keep
-            orig_rec(self)
+            orig_rec(self, *a, **kw)
         InprocEngine._deliver = deliver
         try:
             return orig_run()
