@@ -24,13 +24,14 @@ from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.errors import DecodeError, NodeFault
 from hil.kinematics import Kinematics, load_model
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
+from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
 HEARTBEAT_S = 0.01  # NodeStatus while waiting, as the DBC's cycle time says
 STALL_S = 0.5  # realtime: no new JointState this long is a fault
 
 
-class ControllerCore:
+class ControllerCore(Outbox):
     name = "controller"
 
     def __init__(self, spec: BenchSpec):
@@ -59,12 +60,8 @@ class ControllerCore:
         self.stale = self.corrupt = self.missed = 0
         self.singular = False
         self.hb_counter = 0
-        self.frames: list[tuple[str, can.Message]] = []
+        Outbox.__init__(self)
         self.events: list[tuple[str, dict]] = []
-
-    def take(self) -> list[tuple[str, can.Message]]:
-        out, self.frames = self.frames, []
-        return out
 
     @property
     def done(self) -> bool:
@@ -72,8 +69,8 @@ class ControllerCore:
 
     def _heartbeat(self, cycle: int) -> None:
         self.hb_counter += 1
-        self.frames.append(("control", self.cc.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN,
-                                                           cycle, 0, self.stale, self.hb_counter)))
+        self.emit("control", self.cc.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN,
+                                                 cycle, 0, self.stale, self.hb_counter))
 
     def on_frame(self, bus: str, msg: can.Message) -> None:
         j = self.js_ids.get(msg.arbitration_id)
@@ -148,14 +145,15 @@ class ControllerCore:
         c = k & 0xFF
         for j in range(self.n):
             if self.counter[j] >= 0:
-                self.frames.append(("control", cc.acc_ref(j, float(out.acc_ref[j]), self.counter[j])))
+                self.emit("control", cc.acc_ref(j, float(out.acc_ref[j]), self.counter[j]))
         if out.q_cmd is not None:
-            self.frames += [("control", m) for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd)]
+            for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd):
+                self.emit("control", m)
         if out.x_cmd is not None:
             x, xd = out.x_cmd, out.xd_cmd
-            self.frames.append(("control", cc.encode("MonitorTask", {
+            self.emit("control", cc.encode("MonitorTask", {
                 "XCmd": x[0], "YCmd": x[1], "ZCmd": x[2], "XdCmd": xd[0], "YdCmd": xd[1],
-                "ZdCmd": xd[2], "Damping": out.damping, "Singular": int(out.singular)}, c)))
+                "ZdCmd": xd[2], "Damping": out.damping, "Singular": int(out.singular)}, c))
         if out.singular != self.singular:
             self.singular = out.singular
             self.events.append(("singularity" if out.singular else "singularity_cleared",

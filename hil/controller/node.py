@@ -24,6 +24,7 @@ class ControllerNode(Node):
         self.plan.gate_inbox(self.core, self.clock.now)
         self.bus = self.spec.open("control", self.core.subscriptions["control"])
         self._buses.append(self.bus)
+        self.send_now(self.core, {"control": self.bus}, self.plan)  # each AccRef out as it is made
 
     def _poll(self) -> None:
         self.core.poll(self.clock.now())

@@ -29,12 +29,13 @@ from hil.emulator.plant import Plant, Sample
 from hil.errors import NodeFault
 from hil.kinematics import load_model
 from hil.protocol.codec import DRIVE_TX, NODE_RECORDER
+from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
 FLOW_EVERY = 50  # lockstep: cycles between flow-control checkpoints
 
 
-class EmulatorCore:
+class EmulatorCore(Outbox):
     name = "emulator"
 
     def __init__(self, spec: BenchSpec, free_run: bool = False):
@@ -90,12 +91,8 @@ class EmulatorCore:
         self.drive_errors = sorted(((f.joint, f.start_cycle(T), f.error) for f in cfg.faults
                                     if f.kind == "drive_error"), key=lambda e: e[1])
         self._held: dict[int, tuple[float, float]] = {}
-        self.frames: list[tuple[str, can.Message]] = []
+        Outbox.__init__(self)
         self.events: list[tuple[str, dict]] = []
-
-    def take(self) -> list[tuple[str, can.Message]]:
-        out, self.frames = self.frames, []
-        return out
 
     def _fault(self, reason: str) -> NodeFault:
         return NodeFault(self.name, self.k, reason)
@@ -116,7 +113,7 @@ class EmulatorCore:
             return
         req = self.dc.request_of(msg.arbitration_id, msg.data, msg.is_remote_frame)
         if req is not None:  # an RTR: answered at once, from the emulated state
-            self.frames.append(("drive", self.dc.answer(axis.node_id, req.base, axis.request(req.base))))
+            self.emit("drive", self.dc.answer(axis.node_id, req.base, axis.request(req.base)))
             return
         if lay.base in DRIVE_TX:
             return  # another drive's frame on our ID (a misconfigured bus): not a command
@@ -138,7 +135,7 @@ class EmulatorCore:
         self.events.append(("axis_state", {"axis": axis.node_id, "state": int(axis.state), "error": axis.error}))
 
     def _heartbeat(self, axis: Axis) -> None:
-        self.frames.append(("drive", self.dc.heartbeat(axis.node_id, axis.error, axis.state)))
+        self.emit("drive", self.dc.heartbeat(axis.node_id, axis.error, axis.state))
 
     # ---------------------------------------------------------------- the cycle
     def sample(self) -> Sample:
@@ -161,7 +158,7 @@ class EmulatorCore:
             pos, vel = float(s.pos_rev[j]), float(s.vel_rev_s[j])
             if self.stuck:
                 pos, vel = self._stuck(j, k, pos, vel)
-            self.frames.append(("drive", dc.encoder_estimates(axis.node_id, pos, vel)))
+            self.emit("drive", dc.encoder_estimates(axis.node_id, pos, vel))
         if k % self.hb_cycles == 0:
             for a in self.axes:
                 self._heartbeat(a)
@@ -185,9 +182,9 @@ class EmulatorCore:
         self.truth = None
         cc = self.cc
         c = k & 0xFF
-        self.frames += [("control", m) for m in cc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot,
-                                                           TauDis=s.tau_dis)]
-        self.frames.append(("control", cc.encode("SimTick", {"Cycle": k, "Applied": applied}, c)))
+        for m in cc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot, TauDis=s.tau_dis):
+            self.emit("control", m)
+        self.emit("control", cc.encode("SimTick", {"Cycle": k, "Applied": applied}, c))
 
     def torques_in(self) -> bool:
         return not self.pending

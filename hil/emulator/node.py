@@ -43,6 +43,7 @@ class EmulatorNode(Node):
             self.core.n = 2 ** 62
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
         self._buses += list(self.bus.values())
+        self.send_now(self.core, self.bus, self.plan)  # each axis's estimate out as it is made
 
     def _flush(self) -> None:
         self.flush(self.core, self.bus, self.plan)

@@ -155,9 +155,22 @@ class Node:
     def fault(self, reason: str) -> NodeFault:
         return NodeFault(self.name, self.cycle, reason)
 
+    def send_now(self, core, buses: dict[str, can.BusABC], plan=None) -> None:
+        """From now on each frame the core makes goes on its bus at once (through the run's
+        injected faults, `plan`), not at the next `flush` (`Outbox.send_now`)."""
+        now = self.clock.now
+
+        def send(bus: str, msg: can.Message) -> None:
+            if plan is not None and plan.active:
+                for b, m in plan.outgoing([(bus, msg)], core.k, now()):
+                    buses[b].send(m)
+            else:
+                buses[bus].send(msg)
+        core.send_now = send
+
     def flush(self, core, buses: dict[str, can.BusABC], plan=None) -> None:
-        """Send what the core has to send (through the run's injected faults, `plan`), and
-        report its events."""
+        """Send what the core has still to send (through the run's injected faults, `plan`),
+        and report its events."""
         frames = core.take()
         if plan is not None and plan.active:
             frames = plan.outgoing(frames, core.k, self.clock.now())

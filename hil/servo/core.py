@@ -33,6 +33,7 @@ from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from
 from hil.errors import DecodeError, NodeFault
 from hil.protocol.cansimple import command_frame
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState, servo_node
+from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
 
@@ -43,7 +44,7 @@ class Stage(Enum):
     DONE = "done"
 
 
-class ServoCore:
+class ServoCore(Outbox):
     def __init__(self, spec: BenchSpec, joint: int):
         self.spec, self.j = spec, joint
         self.name = f"servo{joint}"
@@ -85,15 +86,11 @@ class ServoCore:
         self.loop_lat: list[float] = []  # encoder(k-1) -> AccRef(k-1), s, since last taken
         self.stale = self.late = self.corrupt = self.out_of_order = 0
         self.status_counter = 0
-        self.frames: list[tuple[str, can.Message]] = []
+        Outbox.__init__(self)
         self.events: list[tuple[str, dict]] = []
         self._shut = False
 
     # ------------------------------------------------------------------ outputs
-    def take(self) -> list[tuple[str, can.Message]]:
-        out, self.frames = self.frames, []
-        return out
-
     def _fault(self, reason: str) -> NodeFault:
         return NodeFault(self.name, self.k, reason)
 
@@ -102,7 +99,7 @@ class ServoCore:
             if isinstance(cmd, SetInputTorque) and not self.bringup.torque_allowed and (
                     cmd.torque != 0.0 or self.bringup.phase is Phase.WAIT_HEARTBEAT):
                 continue  # no torque to an axis not confirmed in closed loop; none at all if never armed
-            self.frames.append(("drive", command_frame(self.dc, self.node, cmd)))
+            self.emit("drive", command_frame(self.dc, self.node, cmd))
 
     # ------------------------------------------------------------------- inputs
     def on_frame(self, bus: str, msg: can.Message) -> None:
@@ -266,11 +263,11 @@ class ServoCore:
             self.stale += 1
             acc, hold = None, False
         self.s, out = servo_step(self.p, self.s, ServoInputs(q, q_dot, acc, hold or self.stop_at is not None))
-        self.frames.append(("control", self.cc.joint_state(
+        self.emit("control", self.cc.joint_state(
             self.j, k, Q=q, Qd=q_dot, TauDisHat=out.tau_dis_hat, Iq=out.i_q,
             DobActive=int(self.p.dob_enabled), Saturated=int(out.saturated),
             AccRefStale=int(out.acc_ref_stale and k > 0), Holding=int(out.holding),
-            DriveFault=int(not self.bringup.torque_allowed), EncoderLate=0)))
+            DriveFault=int(not self.bringup.torque_allowed), EncoderLate=0))
         self._drive([SetInputTorque(motor_torque(self.p, out.tau_cmd))])
         if self.hb is not None and self.spec.torque_enabled:  # a dry run never arms the axis
             self.bringup, cmds = self.bringup.step(self.hb, now, self.bringup_timeout)
@@ -278,9 +275,9 @@ class ServoCore:
         self.holding = out.holding
         if k % 10 == 0:
             self.status_counter += 1
-            self.frames.append(("control", self.cc.node_status(
+            self.emit("control", self.cc.node_status(
                 servo_node(self.j), NodeRole.SERVO, NodeState.HOLD if out.holding else NodeState.RUN,
-                k, 0, self.stale, self.status_counter)))
+                k, 0, self.stale, self.status_counter))
         self.t_enc_prev = enc.timestamp
         self.t_lost = None
         self.k = k + 1

@@ -29,6 +29,7 @@ class ServoNode(Node):
         subs = self.core.subscriptions
         self.bus = {name: self.spec.open(name, ids) for name, ids in subs.items()}
         self._buses += list(self.bus.values())
+        self.send_now(self.core, self.bus, self.plan)  # JointState out before the torque is encoded
 
     def _flush(self) -> None:
         self.flush(self.core, self.bus, self.plan)
