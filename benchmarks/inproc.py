@@ -19,7 +19,6 @@ pure cores alone (plant step, control law, servo steps: no frames), and python-c
 
 from __future__ import annotations
 
-import argparse
 import json
 import tempfile
 import time
@@ -176,11 +175,8 @@ def delivery_cost(frames: int = 20000) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=4.0, help="simulated seconds per run")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap = netns.parser(__doc__, duration=4.0, repeat=3)
     ap.add_argument("--no-processes", action="store_true", help="skip the multi-process lockstep runs")
-    ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if not a.no_processes:
         netns.enter()

@@ -19,7 +19,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import argparse
 import json
 import multiprocessing as mp
 import os
@@ -170,11 +169,8 @@ def bench_run(duration: float, out: Path, rt: bool) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds per bench run")
-    ap.add_argument("--repeat", type=int, default=2)
+    ap = netns.parser(__doc__, duration=5.0, repeat=2)
     ap.add_argument("--rt", action="store_true", help="bench with --rt, bare chain with the same scheduling")
-    ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     netns.enter()
     cycles = int(a.duration * 1000)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import argparse
 import json
 import multiprocessing as mp
 import shutil
@@ -105,12 +104,10 @@ def bench_cycles(path: Path) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=30.0)
+    ap = netns.parser(__doc__, duration=30.0)
     ap.add_argument("--scenario", default="paper-fig15")
     ap.add_argument("--rt", action="store_true", help="run the bench with --rt, and the empty loop likewise")
     ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the run's MCAP in DIR")
-    ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     netns.enter()
     from hil import config

@@ -55,6 +55,11 @@ def running_servo(sp: BenchSpec, j: int = 0) -> tuple[ServoCore, float]:
     return s, 0.003
 
 
+def joint_state_out(sp, s: ServoCore) -> dict:
+    """The signals of the JointState the servo has sent since the last take."""
+    return dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))[f"JointState_J{s.j}"]
+
+
 def encoder(sp, j, pos=0.0, vel=0.0):
     return sp.drive.encoder_estimates(sp.cfg.joints[j].node_id, pos, vel)
 
@@ -70,7 +75,7 @@ def test_servo_lockstep_waits_for_the_acc_ref_of_its_own_previous_cycle():
     feed(s, "control", sp.control.acc_ref(0, 5.0, counter=7), t + 2 * T)  # another cycle's: ignored
     assert s.take() == [] and s.k == 1
     feed(s, "control", sp.control.acc_ref(0, 5.0, counter=0), t + 2 * T)
-    js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+    js = joint_state_out(sp, s)
     assert js["Counter"] == 1 and js["AccRefStale"] == 0 and s.stale == 0
 
 
@@ -85,7 +90,7 @@ def test_servo_lockstep_runs_stale_once_the_awaited_acc_ref_is_lost():
     s.poll(t + 2 * T + loss / 2)
     assert s.take() == [] and s.stale == 0  # still waiting
     s.poll(s.next_wakeup())
-    js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+    js = joint_state_out(sp, s)
     assert js["Counter"] == 1 and js["AccRefStale"] == 1 and s.stale == 1
 
 
@@ -116,7 +121,7 @@ def test_servo_realtime_holds_after_stale_cycles_without_acc_ref():
     holding = []
     for k in range(sp.cfg.servo.stale_cycles + 3):
         feed(s, "drive", encoder(sp, 0), t + (k + 1) * T)
-        js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+        js = joint_state_out(sp, s)
         holding.append(js["Holding"])
     assert s.stale == sp.cfg.servo.stale_cycles + 2  # every cycle after the first lacked its AccRef
     assert holding[-1] == 1 and holding[0] == 0
@@ -283,7 +288,7 @@ def test_servo_never_lets_a_delayed_old_acc_ref_replace_a_newer_one():
     assert s.out_of_order == 1 and s.acc_ref_in()
     s.take()
     feed(s, "drive", encoder(sp, 0), t + 2 * T)
-    js = dict(decoded(sp.control, [f for f in s.take() if f[0] == "control"]))["JointState_J0"]
+    js = joint_state_out(sp, s)
     assert js["Counter"] == 1 and js["AccRefStale"] == 0 and s.stale == 0
 
 
