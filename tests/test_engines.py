@@ -108,3 +108,21 @@ def test_an_inproc_run_stopped_midway_leaves_a_finalized_log(bench, tmp_path, ho
         assert b.p.returncode != 0 and "interrupted" in stop[0]["reason"]
     else:
         assert "ended without stopping" in stop[0]["reason"]
+
+
+def test_inproc_events_are_logged_on_the_frames_clock(tmp_path):
+    """The in-process engine runs on virtual time: its events are logged at it, so in Foxglove
+    an event sits among the frames of its moment (here the injected bus-off, at the cycle
+    of its fault_injected event)."""
+    path = up_log(tmp_path, "fault-bus-off", "--engine", "inproc", timeout=300)
+    ticks, events = {}, []
+    with open(path, "rb") as fh:
+        for _, ch, msg in make_reader(fh).iter_messages(topics=["/dbc/control/SimTick", "/hil/events"]):
+            if ch.topic == "/hil/events":
+                events.append((msg.log_time, json.loads(msg.data)))
+            else:
+                ticks[json.loads(msg.data)["Cycle"]] = msg.log_time
+    t, ev = next((t, e) for t, e in events if e["event"] == "fault_injected")
+    assert ticks[ev["cycle"] - 1] <= t <= ticks[ev["cycle"] + 1]
+    t_stop = next(t for t, e in events if e["event"] == "stop")
+    assert t_stop >= max(ticks.values())

@@ -25,21 +25,23 @@ class RecorderCore:
                                 run_metadata(spec, metadata), run_attachments(spec))
         self.rec.event("start", node="recorder", message=str(path))
         self.stop_fields: dict = {}
+        self.stop_at_ns: int | None = None
         self.t_status = -float("inf")
         self.status_counter = 0
 
-    def on_event(self, name: str, fields: dict) -> None:
-        """An event for `/hil/events`. The supervisor's `stop` (its category and reason) is held
-        and merged into the one `stop` event written when the file is finalized."""
+    def on_event(self, name: str, fields: dict, at_ns: int | None = None) -> None:
+        """An event for `/hil/events` (at `at_ns`, else now). The supervisor's `stop` (its
+        category and reason) is held and merged into the one `stop` event written when the
+        file is finalized."""
         if name == "stop":
-            self.stop_fields = fields
+            self.stop_fields, self.stop_at_ns = fields, at_ns
         else:
-            self.rec.event(name, **fields)
+            self.rec.event(name, at_ns=at_ns, **fields)
 
     def finalize(self) -> None:
         """The `stop` event, then the file's summary. Safe to call twice."""
         if not self.rec._closed:
-            self.rec.event("stop", **{**self.stop_fields, "node": "recorder"})
+            self.rec.event("stop", at_ns=self.stop_at_ns, **{**self.stop_fields, "node": "recorder"})
             self.rec.stop()
 
     def next_wakeup(self) -> float:

@@ -45,7 +45,7 @@ def _serve(conn, engine_end, spec: BenchSpec, path: Path, metadata: dict) -> Non
                 break
             for item in batch:
                 if item[0] == _EVENT:
-                    core.on_event(item[1], item[2])
+                    core.on_event(item[1], item[2], item[3])
                     continue
                 record(*item)
                 t = item[1] * 1e-9
@@ -82,8 +82,8 @@ class ForkedRecorder:
         if len(self._items) >= BATCH:
             self._send()
 
-    def on_event(self, name: str, fields: dict) -> None:
-        self._items.append((_EVENT, name, fields))
+    def on_event(self, name: str, fields: dict, at_ns: int | None = None) -> None:
+        self._items.append((_EVENT, name, fields, at_ns))
 
     def _send(self) -> None:
         items, self._items = self._items, []

@@ -211,9 +211,12 @@ class MCAPRecorder(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:  # can.Listener
         self.record(msg.channel if msg.channel in self.stats else next(iter(self.stats)), msg)
 
-    def event(self, event: str, **fields) -> None:
+    def event(self, event: str, *, at_ns: int | None = None, **fields) -> None:
+        """One `/hil/events` message, logged at `at_ns` (the sender's clock, as the frames'
+        times; the in-process engine's virtual time), else now."""
         if not self._closed:
-            self._ev.log(json.dumps({"event": event, **fields}).encode(), log_time=time.time_ns())
+            self._ev.log(json.dumps({"event": event, **fields}).encode(),
+                         log_time=time.time_ns() if at_ns is None else at_ns)
 
     def stop(self) -> None:  # can.Listener; finalizes the file, safe to call twice
         if self._closed:

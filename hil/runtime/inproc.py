@@ -75,7 +75,8 @@ class InprocEngine:
     def _event(self, node: str, name: str, fields: dict) -> None:
         ev = {"node": node, "event": name, **fields}
         self.events.append(ev)
-        self.recorder.on_event(name, {k: v for k, v in ev.items() if k != "event"})
+        fields = {k: v for k, v in ev.items() if k != "event"}
+        self.recorder.on_event(name, fields, int((self.wall0 + self.now) * 1e9))  # virtual time, as the frames
 
     def _collect(self, core) -> None:
         out = core.take()
