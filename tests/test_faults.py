@@ -151,3 +151,40 @@ def test_killed_recorder_stops_the_bench_and_its_log_stays_readable(tmp_path):
     assert rc != 0 and exit_s < EXIT_S and "recorder died" in line, (exit_s, line)
     rep = inspect(path)
     assert rep["integrity"]["truncated"] and rep["cycles"] > 100  # cut, not lost
+
+
+def test_a_killed_supervisor_leaves_no_node_running_and_a_finalized_log(tmp_path):
+    """kill -9 of `hil up` itself: every node gets its parent-death SIGTERM, makes its
+    controlled stop and exits; the recorder finalizes the log."""
+    from mcap.reader import make_reader
+
+    b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "600", "--out", str(tmp_path)))
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(iter(b.p.stderr.readline, "")), daemon=True)
+    reader.start()
+    nodes: dict[int, list[str]] = {}
+    try:
+        deadline = time.monotonic() + 90
+        while not any("nodes up, running" in line for line in err):
+            assert b.p.poll() is None and time.monotonic() < deadline, "".join(err)
+            time.sleep(0.02)
+        time.sleep(0.5)
+        nodes = _children(b.p.pid)
+        assert len(nodes) == 6, nodes
+        os.kill(b.p.pid, signal.SIGKILL)
+        b.p.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(os.path.exists(f"/proc/{p}") for p in nodes):
+            time.sleep(0.05)
+        left = [p for p in nodes if os.path.exists(f"/proc/{p}")]
+        assert not left, [nodes[p] for p in left]
+    finally:
+        for p in nodes:  # never leave one behind, even on failure
+            try:
+                os.kill(p, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        b.kill()
+    (path,) = tmp_path.glob("*.mcap")
+    with open(path, "rb") as fh:
+        assert make_reader(fh).get_summary() is not None  # finalized

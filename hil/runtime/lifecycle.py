@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import gc
 import json
+import os
 import signal
 import sys
 import time
@@ -125,6 +126,25 @@ def is_fresh(msg: can.Message, period_s: float) -> bool:
     return msg.timestamp > 0 and time.time() - msg.timestamp < 0.5 * period_s
 
 
+SUPERVISOR_ENV = "HIL_SUPERVISOR_PID"  # set by the supervisor for the nodes it starts
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def stop_with_supervisor() -> None:
+    """A node the supervisor started gets SIGTERM, its controlled stop, when the supervisor
+    dies, however it dies (Linux's parent-death signal): a killed supervisor leaves no node
+    running, and the recorder finalizes the log."""
+    pid = os.environ.get(SUPERVISOR_ENV)
+    if not pid:
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(pid):  # it died before the prctl took
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 class Node:
     """Base of the node processes. Subclasses implement the phases; `main` sequences them."""
 
@@ -194,6 +214,7 @@ class Node:
 
     def main(self) -> int:
         """Run the whole lifecycle. Returns the exit code; faults are reported, then re-raised."""
+        stop_with_supervisor()
         try:
             self.configure()
             if self.rt:

@@ -23,6 +23,7 @@ from typing import Callable
 
 from hil.errors import HilError
 from hil.runtime.faults import stopping_nodes
+from hil.runtime.lifecycle import SUPERVISOR_ENV
 from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
 
@@ -33,8 +34,10 @@ RECORDER_GRACE_S = 5.0  # the recorder drains (at most 3.2 s) and finalizes; nev
 
 def node_env() -> dict[str, str]:
     """The nodes' matrices are 3x3 to 6x6: BLAS worker threads would only spin and take the
-    CPU the loop needs (seen in a profile as blas_thread_server), so BLAS runs single-threaded."""
-    return {**os.environ, **{k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}}
+    CPU the loop needs (seen in a profile as blas_thread_server), so BLAS runs single-threaded.
+    And a node stops when this process dies (`lifecycle.stop_with_supervisor`)."""
+    return {**os.environ, **{k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")},
+            SUPERVISOR_ENV: str(os.getpid())}
 
 
 @dataclass
