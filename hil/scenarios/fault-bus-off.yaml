@@ -5,7 +5,9 @@ description: >
   (bus-off: it neither sends nor hears). The servos count the missing AccRefs lost and ride
   those cycles through on their previous ones (stale, in lockstep after
   runtime.loss_timeout_s); back on the bus, the controller takes up the servos' cycle, the
-  cycles it never heard counted, and the arm tracks as in Fig. 15.
+  cycles it never heard counted, and the arm tracks as in Fig. 15. The limits judge a
+  --lockstep run; in realtime the servos hold after servo.stale_cycles, and the controller,
+  deaf for longer than its 0.5 s stall timeout, faults and the bench stops.
 faults:
   - {kind: bus_off, node: controller, at_cycle: 1200, duration_s: 1.2}
 limits:

@@ -6,6 +6,8 @@ description: >
   timeout and a fault, and the elbow's servo names the lost estimate at half the lockstep
   timeout, before the controller would time out on its JointState. The bench Estops the
   elbow's axis and makes a controlled stop of the others; the limits bound when each is safe.
+  They judge a --lockstep run; in realtime the servo's loss is a fault after
+  servo.encoder_timeout_s.
 runtime: {lockstep_timeout_s: 0.6}
 faults:
   - {kind: encoder_dropout, joint: 2, at_cycle: 1200, duration_s: 1.0}
