@@ -71,6 +71,28 @@ print(" ".join(got))
     assert out.split() == ["0x101", "0x1fff0001"]
 
 
+def test_exact_id_filters_in_user_space_are_one_lookup_and_match_python_cans():
+    """Past the kernel (or without its filter), python-can's filter semantics: an exact id
+    passes, an id of the other kind (standard/extended) only where the filter leaves it open."""
+    out = _run_in_netns("""
+import can
+filters = [{"can_id": 0x101, "can_mask": 0x7FF, "extended": False}, {"can_id": 0x120, "can_mask": 0x7FF}]
+tx = can.Bus(interface="hil_udp", channel="239.74.163.53", port=45004)
+rx = can.Bus(interface="hil_udp", channel="239.74.163.53", port=45004, can_filters=filters)
+rx._rx.setsockopt(__import__("socket").SOL_SOCKET, 27, 0)  # SO_DETACH_FILTER: user space decides alone
+ref = can.Bus(interface="virtual", channel="ref", can_filters=filters)  # python-can's own filter
+sent = [(0x100, False), (0x101, False), (0x101, True), (0x120, False), (0x120, True), (0x7FF, False)]
+for i, ext in sent:
+    tx.send(can.Message(arbitration_id=i, is_extended_id=ext, data=b"x"))
+got = []
+while (m := rx.recv(0.2)) is not None:
+    got.append((m.arbitration_id, m.is_extended_id))
+want = [f for f in sent if ref._matches_filters(can.Message(arbitration_id=f[0], is_extended_id=f[1]))]
+print(got == want, len(got), rx._exact is not None)
+""")
+    assert out.split() == ["True", "3", "True"]
+
+
 def test_rejects_non_multicast_channel():
     with pytest.raises(can.CanInitializationError):
         can.Bus(interface="hil_udp", channel="10.0.0.1", port=45004)

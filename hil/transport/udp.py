@@ -121,8 +121,11 @@ class LoopbackUdpBus(BusABC):
 
     def _apply_filters(self, filters) -> None:
         """Exact-ID filters also go into the kernel as a socket filter, as socketcan's do,
-        so a node is not woken for frames it would discard."""
+        so a node is not woken for frames it would discard; and user space tests a frame
+        against them as one set lookup (`_exact`), not python-can's walk of the filter list,
+        which costs a microsecond a filter (an emulated drive answers some 30 ids an axis)."""
         self._bpf = None
+        self._exact: frozenset[tuple[int, bool]] | None = None
         try:
             self._rx.setsockopt(socket.SOL_SOCKET, SO_DETACH_FILTER, 0)
         except OSError:
@@ -135,6 +138,9 @@ class LoopbackUdpBus(BusABC):
             if f["can_mask"] & full != full:
                 return  # a masked range: leave it to the user-space filter
             ids.append(f["can_id"] & full)
+        # (id, extended); a filter that does not say "extended" passes both kinds, as python-can's
+        self._exact = frozenset((i, ext) for i, f in zip(ids, filters)
+                                for ext in ((bool(f["extended"]),) if "extended" in f else (False, True)))
         try:
             insns = id_filter_program(sorted(set(ids)))
         except ValueError:
@@ -192,10 +198,14 @@ class LoopbackUdpBus(BusABC):
             if d is None:
                 timeout = 0.0 if timeout is not None else None
                 continue
+            exact = self._exact
+            if exact is not None and (d["arbitration_id"], d["is_extended_id"]) not in exact:
+                timeout = 0.0 if timeout is not None else None  # filtered out: as if not received
+                continue
             t_ns = d.pop("t_ns")
             if t_ns is not None:
                 d["timestamp"] = t_ns * 1e-9
-            return can.Message(check=False, **d), False
+            return can.Message(check=False, **d), exact is not None
 
     def recv_frames(self, limit: int) -> list[tuple[int, int, bool, bool, bool, bytes]]:
         """Up to `limit` queued frames, without blocking, as (receive time ns, arbitration_id,
