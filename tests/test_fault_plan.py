@@ -141,12 +141,13 @@ def test_bus_off_loses_both_ways_for_its_duration_on_the_nodes_clock_then_rejoin
     core.k = 10
     now[0] = 1.4  # ... for 0.5 s of its clock, whatever its cycles do (they stop: it hears nothing)
     core.on_frame("control", acc_refs(sp, 1)[0][1])
-    assert len(heard) == 1 and plan.lost_off_bus == 3
+    assert plan.outgoing(acc_refs(sp, 1), cycle=10, now=1.4) == []  # still off: lost both ways
+    assert len(heard) == 1 and plan.lost_off_bus == 4
     assert plan.events[0][0] == "fault_injected" and plan.events[0][1]["target"] == "controller"
     now[0] = 1.5
     core.on_frame("control", acc_refs(sp, 1)[0][1])  # back on the bus
     assert len(heard) == 2 and len(plan.outgoing(acc_refs(sp, 1), cycle=10, now=1.5)) == 1
-    assert plan.events[-1] == ("bus_rejoined", {"node": "controller", "cycle": 10, "lost": 3})
+    assert plan.events[-1] == ("bus_rejoined", {"node": "controller", "cycle": 10, "lost": 4})
 
 
 def test_a_fault_naming_a_node_the_bench_has_not_is_refused():
