@@ -123,7 +123,7 @@ class LoopbackUdpBus(BusABC):
         """Exact-ID filters also go into the kernel as a socket filter, as socketcan's do,
         so a node is not woken for frames it would discard; and user space tests a frame
         against them as one set lookup (`_exact`), not python-can's walk of the filter list,
-        which costs a microsecond a filter (an emulated drive answers some 30 ids an axis)."""
+        whose cost grows with it (an emulated drive answers some 30 ids an axis)."""
         self._bpf = None
         self._exact: frozenset[tuple[int, bool]] | None = None
         try:
