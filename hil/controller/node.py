@@ -56,5 +56,6 @@ class ControllerNode(Node):
                 core.on_frame("control", msg)
                 if not self.spec.lockstep and not is_fresh(msg, core.T):  # we are late: skip to the newest
                     drain(self.bus, lambda m: core.on_frame("control", m))
-            self.status.beat(**core.status())
+            if self.status.due():  # built only when due: after a cycle's last JointState, the step is next
+                self.status.beat(**core.status())
         self.status.beat(force=True, **core.status())
