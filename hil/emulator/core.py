@@ -87,7 +87,6 @@ class EmulatorCore(Outbox):
         window = {kind: [(f.joint, f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)))
                          for f in cfg.faults if f.kind == kind] for kind in ("encoder_stuck", "encoder_dropout")}
         self.stuck, self.dropout = window["encoder_stuck"], window["encoder_dropout"]
-        self.withheld: set[int] = set()  # axes whose estimate of this sample dropped out
         self.drive_errors = sorted(((f.joint, f.start_cycle(T), f.error) for f in cfg.faults
                                     if f.kind == "drive_error"), key=lambda e: e[1])
         self._held: dict[int, tuple[float, float]] = {}
@@ -147,10 +146,10 @@ class EmulatorCore(Outbox):
         dc = self.dc
         # axes whose estimate dropped out: their servos get no sample, so no torque is due (the
         # drive keeps its last setpoint, as ODrive does), and the cycle goes on without them
-        self.withheld = {self.axes[j].node_id for j, start, end in self.dropout if start <= k < end}
-        self.pending = {a.node_id for a in self.axes if a.torque_enabled} - self.withheld  # the torques k awaits
+        withheld = {self.axes[j].node_id for j, start, end in self.dropout if start <= k < end}
+        self.pending = {a.node_id for a in self.axes if a.torque_enabled} - withheld  # the torques k awaits
         for j, axis in enumerate(self.axes):
-            if axis.node_id in self.withheld:
+            if axis.node_id in withheld:
                 if any(joint == j and start == k for joint, start, _ in self.dropout):
                     self.events.append(("fault_injected", {"kind": "encoder_dropout", "target": f"servo{j}",
                                                            "axis": axis.node_id, "cycle": k}))

@@ -94,7 +94,7 @@ class FaultPlan:
     def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int,
                  now: float = 0.0) -> list[tuple[str, can.Message]]:
         """What goes on the bus instead of `frames`, sent at the sender's `cycle` at `now`."""
-        if frames and (self.off or self._off_until is not None) and self.off_bus(cycle, now):
+        if frames and self.off_bus(cycle, now):
             self.lost_off_bus += len(frames)
             return []
         if self.hits:

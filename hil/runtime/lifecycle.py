@@ -178,14 +178,14 @@ class Node:
     def send_now(self, core, buses: dict[str, can.BusABC], plan=None) -> None:
         """From now on each frame the core makes goes on its bus at once (through the run's
         injected faults, `plan`), not at the next `flush` (`Outbox.send_now`)."""
+        if plan is None or not plan.active:
+            core.send_now = lambda bus, msg: buses[bus].send(msg)
+            return
         now = self.clock.now
 
         def send(bus: str, msg: can.Message) -> None:
-            if plan is not None and plan.active:
-                for b, m in plan.outgoing([(bus, msg)], core.k, now()):
-                    buses[b].send(m)
-            else:
-                buses[bus].send(msg)
+            for b, m in plan.outgoing([(bus, msg)], core.k, now()):
+                buses[b].send(m)
         core.send_now = send
 
     def flush(self, core, buses: dict[str, can.BusABC], plan=None) -> None:

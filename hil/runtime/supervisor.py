@@ -66,7 +66,7 @@ class RunResult:
     wall_s: float
     events: list[dict]
     stats: dict
-    expected_stop: bool = False  # stopped by the fault the scenario injects (a `kill` fault)
+    expected_stop: bool = False  # stopped by the fault the scenario injects (`faults.stopping_nodes`)
 
     @property
     def exit_code(self) -> int:
@@ -113,7 +113,6 @@ class Supervisor:
         self.reason = ""
         self._stop_requested = False
         self.fault_proc: Proc | None = None
-        self.killed: set[str] = set()
         self.drive_tx = None
 
     # -------------------------------------------------------------- processes
@@ -388,7 +387,6 @@ class Supervisor:
         p = next((p for p in self.procs if p.name == node), None)
         if p is None:
             raise HilError(f"faults: kill: no node {node!r} in this bench")
-        self.killed.add(node)
         self._forward({"event": "fault_injected", "node": "supervisor", "kind": "kill", "target": node})
         self._signal(p, signal.SIGKILL)
 
