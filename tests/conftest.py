@@ -86,3 +86,15 @@ def inspect_json(path: str) -> dict:
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
+
+
+def drive_payloads(path) -> dict[int, list[bytes]]:
+    """The drive bus of a lockstep log, per ID: every payload from the first encoder sample on
+    (bring-up heartbeats are paced by the wall clock), heartbeats left out. Two lockstep runs of
+    one scenario, seed and data ID give the same."""
+    from hil.analysis import load
+
+    drive = load(path).buses["drive"]
+    t0 = min(fr.t[0] for fid, fr in drive.items() if fid & 0x1F == 0x09)
+    return {fid: [bytes(row) for row, t in zip(fr.data, fr.t) if t >= t0 and fid & 0x1F != 0x01]
+            for fid, fr in drive.items()}

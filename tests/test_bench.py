@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from hil.analysis import decode_all
 from hil.analysis import load as load_log
-from tests.conftest import inspect_json, run_hil
+from tests.conftest import drive_payloads, inspect_json, run_hil
 
 pytestmark = pytest.mark.multiprocess
 
@@ -86,12 +86,7 @@ def test_lockstep_is_deterministic(tmp_path):
         r, path = up(tmp_path / str(i), "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.3",
                      "--seed", "7")
         assert r.returncode == 0, r.stderr
-        log = load_log(Path(path))
-        drive = log.buses["drive"]
-        # from the first encoder sample on; bring-up heartbeats are paced by the wall clock
-        t0 = min(fr.t[0] for fid, fr in drive.items() if fid & 0x1F == 0x09)
-        seqs.append({fid: [bytes(row) for row, t in zip(fr.data, fr.t) if t >= t0 and fid & 0x1F != 0x01]
-                     for fid, fr in drive.items()})
+        seqs.append(drive_payloads(Path(path)))
     assert seqs[0] == seqs[1]
     assert sum(len(v) for v in seqs[0].values()) >= 300 * 6
 

@@ -244,6 +244,29 @@ def test_emulator_latches_a_command_that_follows_the_periods_torque():
     assert tick["Applied"] == 0b111  # period 0 ran with every axis that answered it
 
 
+def test_emulator_never_applies_a_malformed_drive_frame_and_counts_it():
+    """ODrive's CANSimple has no CRC: a command too short for its signals, or longer than
+    classic CAN carries, is never applied; the axis counts the short one (it feeds the
+    watchdog, as the firmware's receive path does) and the emulator the long one."""
+    sp = spec()
+    emu = EmulatorCore(sp)
+    arm(sp, emu, 0.0)
+    emu.take()
+    nodes = [j.node_id for j in sp.cfg.joints]
+    good = sp.drive.set_input_torque(nodes[0], 0.1)
+    for data in (bytes(good.data)[:3], bytes(good.data) + bytes(4)):
+        bad = sp.drive.set_input_torque(nodes[0], 5.0)
+        bad.data = bytearray(data)
+        feed(emu, "drive", bad, 1e-3)
+    assert emu.axes[0].input_torque == 0.0 and not emu.axes[0].torque_seen
+    assert emu.axes[0].malformed_frames == 1 and emu.malformed() == 2
+    feed(emu, "drive", good, 1e-3)
+    assert emu.axes[0].input_torque == pytest.approx(0.1)
+    for n in nodes[1:]:
+        feed(emu, "drive", sp.drive.set_input_torque(n, 0.1), 1e-3)
+    assert emu.k == 1  # the period waited for the well-formed torque, not the malformed one
+
+
 def test_emulator_skip_integrates_missed_periods_and_says_which():
     sp = spec(lockstep=False)
     emu = EmulatorCore(sp)

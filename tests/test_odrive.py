@@ -424,6 +424,14 @@ def test_watchdog():
         assert not ax.tick(t + 0.04)
     ax.request("Get_Iq", now=0.22)
     assert not ax.tick(0.27) and ax.tick(0.2701)
+    # a malformed frame to the axis feeds it too (the firmware feeds before it decodes), and
+    # applies nothing
+    ax.handle("Clear_Errors", {"Identify": 0})
+    ax.handle("Set_Axis_State", {"Axis_Requested_State": 8}, now=0.3)
+    ax.handle("Set_Input_Torque", {"Input_Torque": 0.2}, now=0.3)
+    ax.malformed(now=0.34)
+    assert not ax.tick(0.38) and ax.input_torque == 0.2 and ax.malformed_frames == 1
+    assert ax.tick(0.3901)
     # idle axes do not trip; a disabled watchdog never does
     idle = Axis(0, AxisConfig(enable_watchdog=True, watchdog_timeout=0.0))
     assert not idle.tick(0.0) and not idle.tick(10.0) and idle.error == 0

@@ -276,6 +276,29 @@ def _with_stuff_bits(n_bytes: int, is_fd: bool, is_ext: bool, nominal: int, data
 
 
 
+def wire_parts(view, bus: str):
+    """(label, id, frames) for every kind of frame a bus carried, each part of one payload length:
+    everything on the wire counts in the load, malformed and unknown frames included. Labels:
+    the message's name, "<name> requests", "malformed" or "unknown IDs"."""
+    for fid, kinds in view.kinds.get(bus, {}).items():
+        for kind, fr in kinds.items():
+            name = view.message_name(bus, fid)
+            label = {"message": name, "request": f"{name} requests", "malformed": "malformed",
+                     "unknown": "unknown IDs"}[kind]
+            for part in fr.by_length().values():
+                yield label, fid, part
+
+
+def _merge_load(a: dict, b: dict) -> dict:
+    """Two parts' per-message figures as one: counts and loads add, bits are frame-weighted means."""
+    n = a["frames"] + b["frames"]
+    out = {k: a[k] + b[k] for k in ("frames", "load_pct", "load_exact_pct", "stuffing_sampled")}
+    for k in ("bits_worst", "bits_no_stuffing", "bits_exact", "stuff_bits_mean"):
+        out[k] = (a[k] * a["frames"] + b[k] * b["frames"]) / n if n else 0.0
+    out["stuff_bits_max"] = max(a["stuff_bits_max"], b["stuff_bits_max"])
+    return out
+
+
 def bus_load(view, warnings: list[str]) -> dict[str, dict]:
     """Load per bus at the configured bitrates, over the bench's own time (`CycleClock`): mean
     and peak in 10 ms windows, with worst-case stuffing (canbusload) and with the frames' own
@@ -283,23 +306,23 @@ def bus_load(view, warnings: list[str]) -> dict[str, dict]:
     log, clock, period = view.log, view.clock, view.period
     dur, n_win, win_cycles = clock.duration, clock.n_windows, clock.win_cycles
     buses = {}
-    for bus, by_id in log.buses.items():
+    for bus in log.buses:
         bc = view.bus_cfg.get(bus, {})
         nominal = int(bc.get("bitrate") or 1_000_000)
         data_rate = bc.get("data_bitrate")
-        db = view.dbs.get(bus)
         load_w = np.zeros(n_win)
         load_x = np.zeros(n_win)
         bits_total = bits_total_x = 0.0
-        per = {}
+        per: dict[str, dict] = {}
         nframes = 0
-        for fid, fr in by_id.items():
-            bits = frame_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate)
-            plain = frame_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate, stuffing="none")
+        for name, fid, fr in wire_parts(view, bus):
+            width = fr.data.shape[1]
+            bits = frame_bits(width, fr.is_fd, fr.is_ext, nominal, data_rate)
+            plain = frame_bits(width, fr.is_fd, fr.is_ext, nominal, data_rate, stuffing="none")
             sample = fr.data[:STUFF_SAMPLE]
             arb_s, data_s = stuff_bits_exact(fid, sample, fr.is_fd, fr.is_ext)
             stuff = arb_s + data_s
-            exact = float(np.mean(_with_stuff_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate,
+            exact = float(np.mean(_with_stuff_bits(width, fr.is_fd, fr.is_ext, nominal, data_rate,
                                                    arb_s, data_s)))
             w = clock.windows(fr.t)
             np.add.at(load_w, w, bits)
@@ -307,16 +330,17 @@ def bus_load(view, warnings: list[str]) -> dict[str, dict]:
             bits_total += bits * len(w)
             bits_total_x += exact * len(w)
             nframes += len(fr.t)
-            name = next((m.name for m in db.messages if m.frame_id == fid), hex(fid)) if db is not None else hex(fid)
-            per[name] = {"frames": int(len(fr.t)), "bits_worst": bits, "bits_no_stuffing": plain,
-                         "load_pct": 100.0 * bits * len(w) / dur / nominal,
-                         "bits_exact": exact, "stuff_bits_mean": float(np.mean(stuff)),
-                         "stuff_bits_max": int(np.max(stuff)), "stuffing_sampled": int(len(sample)),
-                         "load_exact_pct": 100.0 * exact * len(w) / dur / nominal}
+            fig = {"frames": int(len(fr.t)), "bits_worst": bits, "bits_no_stuffing": plain,
+                   "load_pct": 100.0 * bits * len(w) / dur / nominal,
+                   "bits_exact": exact, "stuff_bits_mean": float(np.mean(stuff)),
+                   "stuff_bits_max": int(np.max(stuff)), "stuffing_sampled": int(len(sample)),
+                   "load_exact_pct": 100.0 * exact * len(w) / dur / nominal}
+            per[name] = _merge_load(per[name], fig) if name in per else fig
         load_pct = 100.0 * bits_total / dur / nominal
         full = load_w[:-1] if len(load_w) > 1 else load_w  # the last window is partial
         peak = float(100.0 * full.max() / (win_cycles * period * nominal)) if n_win else 0.0
         full_x = load_x[:-1] if len(load_x) > 1 else load_x
+        odd = view.odd_frames.get(bus, {})
         buses[bus] = {"frames": nframes, "load_pct": load_pct, "peak_load_pct": peak,
                       "load_exact_pct": 100.0 * bits_total_x / dur / nominal,
                       "peak_load_exact_pct": float(100.0 * full_x.max() / (win_cycles * period * nominal))
@@ -326,6 +350,9 @@ def bus_load(view, warnings: list[str]) -> dict[str, dict]:
                                   f"real bit stream's stuff bits, the mean of the first {STUFF_SAMPLE} "
                                   "frames of each id (bits_exact) applied to all its frames",
                       "bitrate": nominal, "data_bitrate": data_rate, "messages": per,
+                      "malformed": odd.get("malformed", {}),
+                      "unknown_id_frames": odd.get("unknown_id_frames", 0),
+                      "unknown_ids": odd.get("unknown_ids", 0),
                       "kernel_dropped": int(log.stats.get(bus, {}).get("kernel_dropped", 0)),
                       "unrecorded_at_stop": int(log.stats.get(bus, {}).get("unrecorded_at_stop", 0)),
                       "over_capacity": peak > 100.0}
@@ -339,19 +366,20 @@ def bus_load(view, warnings: list[str]) -> dict[str, dict]:
 
 
 def window_loads(view, bits_of) -> dict[str, dict[str, np.ndarray]]:
-    """Per bus and id, the bits in each full 10 ms window (as `bus_load` windows them; the last,
-    partial window left out), `bits_of(bus, fid, frames, nominal, data_rate)` bits a frame."""
+    """Per bus and label (`wire_parts`), the bits in each full 10 ms window (as `bus_load`
+    windows them; the last, partial window left out), `bits_of(frames, nominal, data_rate)`
+    bits a frame."""
     clock = view.clock
     n_win = clock.n_windows
     n_full = n_win - 1 if n_win > 1 else n_win
     out: dict[str, dict] = {}
-    for bus, by_id in view.log.buses.items():
+    for bus in view.log.buses:
         bc = view.bus_cfg.get(bus, {})
         nominal = int(bc.get("bitrate") or 1_000_000)
         data_rate = bc.get("data_bitrate")
         out[bus] = {}
-        for fid, fr in by_id.items():
-            acc = np.zeros(n_win)
-            np.add.at(acc, clock.windows(fr.t), bits_of(bus, fid, fr, nominal, data_rate))
-            out[bus][fid] = acc[:n_full]
+        for name, _fid, fr in wire_parts(view, bus):
+            acc = out[bus].setdefault(name, np.zeros(n_win))
+            np.add.at(acc, clock.windows(fr.t), bits_of(fr, nominal, data_rate))
+        out[bus] = {name: acc[:n_full] for name, acc in out[bus].items()}
     return out

@@ -77,7 +77,8 @@ def sequence_check(s: np.ndarray) -> dict[str, int]:
 
 
 def integrity(view) -> tuple[dict[str, dict], dict[str, int]]:
-    """Per control message and in total: lost, duplicated, out-of-order and corrupt frames (E2E).
+    """Per control message and in total: lost, duplicated, out-of-order and corrupt frames (E2E),
+    and per message the malformed ones (a length it never has: neither decoded nor CRC-checked).
     A frame that fails its CRC arrived: it is corrupt, not lost, though its counter (untrusted)
     leaves a gap among the good ones. NodeStatus counts heartbeats, not cycles: not checked."""
     per_msg: dict[str, dict] = {}
@@ -96,6 +97,7 @@ def integrity(view) -> tuple[dict[str, dict], dict[str, int]]:
         c["corrupt"] = int(np.sum(~ok))
         c["lost"] = max(0, c["lost"] - c["corrupt"])
         c["frames"] = int(len(fr.t))
+        c["malformed"] = view.odd_frames.get("control", {}).get("malformed", {}).get(m.name, 0)
         per_msg[m.name] = c
         for k in totals:
             totals[k] += c[k]

@@ -40,7 +40,9 @@ def report(log: Log) -> dict:
         "run": {k: (json.loads(v) if k in RUN_JSON_KEYS else v) for k, v in log.meta.items()},
         "buses": buses,
         "timing": {**timing, "cycle_time_violations": ct_total},
-        "frames": {**totals, "kernel_dropped": sum(b["kernel_dropped"] for b in buses.values()),
+        "frames": {**totals, "malformed": sum(sum(b["malformed"].values()) for b in buses.values()),
+                   "unknown_id": sum(b["unknown_id_frames"] for b in buses.values()),
+                   "kernel_dropped": sum(b["kernel_dropped"] for b in buses.values()),
                    "unrecorded_at_stop": sum(b["unrecorded_at_stop"] for b in buses.values()),
                    "per_message": per_msg},
         "deviation": deviation,
@@ -66,6 +68,8 @@ def read_warnings(view: LogView) -> list[str]:
         warnings.append(f"damaged chunk at byte {d.offset} ({d.reason}), log time "
                         f"{(d.start_ns - log.t0_ns) / 1e9:.3f}..{(d.end_ns - log.t0_ns) / 1e9:.3f} s, channels "
                         f"{channels_text(d.channels)}: its frames are not in the figures")
+    for topic, n in log.unparsed.items():
+        warnings.append(f"{n} messages on {topic} do not parse: skipped")
     for bus in BUS_DBC:
         if bus in view.why_no_db:
             warnings.append(f"{view.why_no_db[bus]}: {bus} frames are counted but not decoded")

@@ -42,7 +42,8 @@ def render_text(r: dict) -> str:
     con.print(b)
     f = r["frames"]
     con.print(f"frames: lost {f['lost']}  duplicated {f['duplicated']}  out of order {f['out_of_order']}  "
-              f"corrupt {f['corrupt']}")
+              f"corrupt {f['corrupt']}  malformed {f.get('malformed', 0)}  "
+              f"unknown id {f.get('unknown_id', 0)}")
     d = Table(title="joint deviation q_cmd - q (rad)")
     for c in ("joint", "rms", "max", "final"):
         d.add_column(c)

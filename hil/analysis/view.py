@@ -73,8 +73,55 @@ class LogView:
         except KeyError:
             return None
 
+    @cached_property
+    def codecs(self) -> dict:
+        """Each bus's codec, built from its attached DBC: the one rule (`kind_of`) of which frames
+        are its messages, as the recorder and the nodes apply it."""
+        from hil.protocol.codec import ControlCodec, DriveCodec
+
+        out = {}
+        for bus, db in self.dbs.items():
+            try:
+                out[bus] = (ControlCodec if bus == "control" else DriveCodec)(db)
+            except Exception:  # noqa: BLE001 - a DBC the codec cannot compile: frames taken as they are
+                pass
+        return out
+
+    @cached_property
+    def kinds(self) -> dict[str, dict[int, dict[str, Frames]]]:
+        """Every bus's frames per id, sorted by what they are (`_Codec.kind_of`: "message",
+        "request", "malformed", "unknown"), whatever lengths the bus carried. A bus without a
+        codec has only "message" (nothing to check its lengths against)."""
+        out: dict[str, dict[int, dict[str, Frames]]] = {}
+        for bus, by_id in self.log.buses.items():
+            codec = self.codecs.get(bus)
+            out[bus] = {}
+            for fid, fr in by_id.items():
+                parts: dict[str, list[Frames]] = {}
+                for n, part in fr.by_length().items():
+                    parts.setdefault(codec.kind_of(fid, n) if codec else "message", []).append(part)
+                out[bus][fid] = {kind: merge_frames(ps) for kind, ps in parts.items()}
+        return out
+
     def frames(self, bus: str, frame_id: int) -> Frames | None:
-        return self.log.buses.get(bus, {}).get(frame_id)
+        """The frames of `frame_id` that are its DBC message (`kinds`): malformed ones and requests
+        are left out, so nothing reads them as the message."""
+        return self.kinds.get(bus, {}).get(frame_id, {}).get("message")
+
+    def message_name(self, bus: str, frame_id: int) -> str:
+        lay = self.codecs[bus].lookup(frame_id) if bus in self.codecs else None
+        return lay.msg.name if lay is not None else f"0x{frame_id:X}"
+
+    @cached_property
+    def odd_frames(self) -> dict[str, dict]:
+        """Per bus, the frames that are not their message: `malformed` per message (a known id at
+        a length its message refuses), and the frames and distinct ids the DBC does not know."""
+        out = {}
+        for bus, by_id in self.kinds.items():
+            mal = {self.message_name(bus, fid): len(k["malformed"].t) for fid, k in by_id.items() if "malformed" in k}
+            unknown = [len(k["unknown"].t) for k in by_id.values() if "unknown" in k]
+            out[bus] = {"malformed": mal, "unknown_id_frames": sum(unknown), "unknown_ids": len(unknown)}
+        return out
 
     def crc_mask(self, m) -> np.ndarray:
         """Which frames of control message `m` pass their E2E CRC (all, for a message without one)."""
@@ -130,3 +177,20 @@ class LogView:
             t_max = max((int(t.max()) for t in t_all if len(t)), default=0)
             self._clock = CycleClock(self.sample_t(), self.period, t_min, t_max)
         return self._clock
+
+
+def merge_frames(parts: list[Frames]) -> Frames:
+    """Frames of one id in several parts (lengths), as one, in receive order: zero-padded to the
+    widest, each frame's length kept where they differ."""
+    if len(parts) == 1:
+        return parts[0]
+    width = max(p.data.shape[1] for p in parts)
+    t = np.concatenate([p.t for p in parts])
+    data = np.zeros((len(t), width), np.uint8)
+    a = 0
+    for p in parts:
+        data[a:a + len(p.t), :p.data.shape[1]] = p.data
+        a += len(p.t)
+    length = np.concatenate([np.full(len(p.t), p.data.shape[1], np.uint8) for p in parts])
+    order = np.argsort(t, kind="stable")
+    return Frames(t[order], data[order], parts[0].is_fd, parts[0].is_ext, length[order])

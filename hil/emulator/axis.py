@@ -18,7 +18,8 @@ and ODrive's 0.6.10 DBC):
 - the watchdog (axis.cpp:165-181): any command to the axis feeds it (can_simple.cpp:60),
   so does entering closed loop (axis.cpp:577); expired in closed loop, the axis disarms
   with WATCHDOG_TIMER_EXPIRED;
-- the answers to RTR requests (Get_*) and the cyclic messages at their configured rates.
+- the answers to RTR requests (Get_*) and the cyclic messages at their configured rates;
+- malformed commands (too short for their signals): fed and counted, never applied.
 
 Errors follow 0.6: `active_errors` and `disarm_reason`; the heartbeat reports their OR as
 `error`. Torques are motor side (N m), positions in turns, velocities in turns/s.
@@ -118,6 +119,7 @@ class Axis:
         # inputs (controller.input_*)
         self.input_pos = self.input_vel = 0.0
         self.input_torque = 0.0  # N m, motor side
+        self.malformed_frames = 0  # commands too short for their signals (`malformed`)
         self.torque_seen = False  # a Set_Input_Torque arrived (the caller resets it)
         # controller state
         self.pos_setpoint = self.vel_setpoint = self.torque_setpoint = 0.0
@@ -201,6 +203,14 @@ class Axis:
             self.active_errors = self.disarm_reason = 0
             self.procedure_result = 0
         return (self.state, self.error) != before
+
+    def malformed(self, now: float | None = None) -> None:
+        """A frame to the axis too short for its command's signals. The firmware feeds the
+        watchdog on any frame to the axis before it decodes one (can_simple.cpp:59-61) and never
+        reads the length (it would apply the stale bytes of its receive mailbox): the axis is
+        fed, applies nothing, and counts it."""
+        self._feed(now)
+        self.malformed_frames += 1
 
     def request(self, cmd: str, now: float | None = None) -> dict | None:
         """An RTR (or empty-frame) request for `cmd`: feeds the watchdog, returns `answer(cmd)`."""

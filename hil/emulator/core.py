@@ -26,9 +26,9 @@ import numpy as np
 from hil import config as config_mod
 from hil.emulator.axis import Axis, AxisConfig
 from hil.emulator.plant import Plant, Sample
-from hil.errors import NodeFault
+from hil.errors import DecodeError, NodeFault
 from hil.kinematics import load_model
-from hil.protocol.codec import DRIVE_TX, NODE_RECORDER
+from hil.protocol.codec import CAN_CLASSIC_MAX, DRIVE_TX, NODE_RECORDER
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
@@ -82,6 +82,7 @@ class EmulatorCore(Outbox):
         self.checkpoint = -1
         self.at_checkpoint = self.waiting_recorder = False
         self.late = self.skipped = 0
+        self.oversized = 0  # drive frames longer than classic CAN's 8 bytes (possible on udp only)
         # injected faults of the drives (`faults:`): a stuck or dropped-out encoder, a drive error
         T = cfg.period_s
         window = {kind: [(f.joint, f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)))
@@ -119,10 +120,14 @@ class EmulatorCore(Outbox):
         if self.lockstep and self.sampled and axis.torque_seen:
             self.latched.append(msg)  # this period's setpoint is latched
             return
+        if len(msg.data) > CAN_CLASSIC_MAX:
+            self.oversized += 1  # no classic CAN controller receives it: nothing to feed or apply
+            return
         try:
             _, sig = self.dc.decode(msg.arbitration_id, msg.data)
-        except Exception:
-            return  # a malformed command is ignored, as a drive would
+        except DecodeError:
+            axis.malformed()
+            return
         changed = axis.handle(lay.base, sig)
         if axis.torque_seen or not axis.torque_enabled:
             self.pending.discard(axis.node_id)  # answered, or no longer in torque control
@@ -243,7 +248,8 @@ class EmulatorCore(Outbox):
     def finish(self) -> None:
         self.send_truth()
         self.finished = True
-        self.events.append(("done", {"cycle": self.k, "late": self.late, "skipped": self.skipped}))
+        self.events.append(("done", {"cycle": self.k, "late": self.late, "skipped": self.skipped,
+                                     "malformed": self.malformed()}))
         self._apply_latched()
 
     # ------------------------------------------------------------- scheduling
@@ -321,6 +327,11 @@ class EmulatorCore(Outbox):
         if self.waiting_recorder and now >= self.t_wait + self.cfg.runtime.lockstep_timeout_s:
             raise self._fault(f"recorder stalled at cycle {self.recorder_cycle}")
         return self.waiting_recorder
+
+    def malformed(self) -> int:
+        """Drive frames to the axes that were never applied: too short for their command's
+        signals (each axis counts its own) or longer than classic CAN carries."""
+        return self.oversized + sum(a.malformed_frames for a in self.axes)
 
     def status(self) -> dict:
         return {"state": "done" if self.finished else ("run" if self.running else "bringup"),

@@ -19,6 +19,14 @@ class Frames:
     is_ext: bool
     length: np.ndarray | None = None  # each frame's payload length, where they differ (else the width)
 
+    def by_length(self) -> dict[int, Frames]:
+        """These frames split by payload length, each part as wide as its frames' payload: a
+        part is what one kind of frame (id, length) put on the wire."""
+        if self.length is None:
+            return {self.data.shape[1]: self}
+        return {int(n): Frames(self.t[m], self.data[m, :n], self.is_fd, self.is_ext)
+                for n in np.unique(self.length) for m in [self.length == n]}
+
 @dataclass
 class DamagedChunk:
     """A chunk of the file that fails its CRC or does not decompress: its messages are lost."""
@@ -40,14 +48,15 @@ class Log:
     truncated: str = ""
     damaged: list[DamagedChunk] = field(default_factory=list)
     t0_ns: int = 0  # log time of the first message of the file (0 when unknown)
+    unparsed: dict[str, int] = field(default_factory=dict)  # per topic, messages that do not parse: skipped
 
     def damage_report(self) -> dict | None:
         """The `integrity` section of the report, or None for an intact log (whose report then
         has no such key: intact logs report exactly what they always did)."""
-        if not self.damaged and not self.truncated:
+        if not self.damaged and not self.truncated and not self.unparsed:
             return None
         t0 = self.t0_ns
-        return {"truncated": bool(self.truncated),
+        return {"truncated": bool(self.truncated), "unparsed_messages": dict(self.unparsed),
                 "damaged_chunks": [{"offset": d.offset, "start_s": (d.start_ns - t0) / 1e9 if d.start_ns else None,
                                     "end_s": (d.end_ns - t0) / 1e9 if d.end_ns else None,
                                     "channels": d.channels, "reason": d.reason} for d in self.damaged]}

@@ -221,7 +221,7 @@ def _load_indexed(path: Path, fh, summary, progress: Progress | None) -> Log:
         if m.name == RUN_METADATA:
             meta = dict(m.metadata)
         elif m.name == STATS_METADATA:
-            stats = {k: json.loads(v) for k, v in m.metadata.items()}
+            stats = _stats(m.metadata)
     for ai in summary.attachment_indexes:
         a = _indexed_record(fh, ai.offset)
         att[a.name] = bytes(a.data)
@@ -232,24 +232,66 @@ def _load_indexed(path: Path, fh, summary, progress: Progress | None) -> Log:
     raw: dict[str, dict[int, list]] = {}
     damaged: list[DamagedChunk] = []
     want = [EVENTS_TOPIC, *(packed or [t for t in topics if t.startswith(RAW_PREFIX)])]
+    unparsed: dict[str, int] = {}
     for topic, log_time, data in _indexed_messages(fh, summary, want, damaged, progress):
         if topic == EVENTS_TOPIC:
-            events.append({"t": log_time, **json.loads(bytes(data))})
+            _add_event(events, unparsed, log_time, bytes(data))
         elif packed:
             packed_msgs.append((bus_of(topic), data))  # a view into its chunk
         else:
-            _add_raw(raw, topic, log_time, bytes(data))
+            _add_raw(raw, unparsed, topic, log_time, bytes(data))
     events.sort(key=lambda e: e["t"])
     log = Log(path, meta, stats, att, events, damaged=damaged,
-              t0_ns=min(ci.message_start_time for ci in summary.chunk_indexes))
-    log.buses = frames_from_packed(packed_msgs) if packed else _frames_from_rows(raw)
+              t0_ns=min(ci.message_start_time for ci in summary.chunk_indexes), unparsed=unparsed)
+    if not packed:
+        log.buses = _frames_from_rows(raw)
+        return log
+    try:
+        log.buses = frames_from_packed(packed_msgs)
+    except (HilError, ValueError, struct.error):
+        # the columnar copy does not parse: the raw channels, the public contract, hold the same frames
+        unparsed[PACKED_PREFIX + "*"] = 1
+        for topic, log_time, data in _indexed_messages(fh, summary, [t for t in topics if t.startswith(RAW_PREFIX)],
+                                                       [], None):
+            _add_raw(raw, unparsed, topic, log_time, bytes(data))
+        log.buses = _frames_from_rows(raw)
     return log
 
 
-def _add_raw(raw: dict, topic: str, log_time: int, data: bytes) -> None:
-    d = json.loads(data)
-    raw.setdefault(bus_of(topic), {}).setdefault(d["id"], []).append(
-        (log_time, bytes(d["data"]), d["is_fd"], d["is_extended"]))
+def _stats(metadata: dict[str, str]) -> dict[str, dict]:
+    """`hil.stats`, per bus; a value that does not parse is left out."""
+    out = {}
+    for k, v in metadata.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            continue
+    return {k: v for k, v in out.items() if isinstance(v, dict)}
+
+
+def _add_event(events: list, unparsed: dict, log_time: int, data: bytes) -> None:
+    try:
+        ev = json.loads(data)
+        if not isinstance(ev, dict):
+            raise ValueError("not an object")
+    except ValueError:
+        unparsed[EVENTS_TOPIC] = unparsed.get(EVENTS_TOPIC, 0) + 1
+        return
+    events.append({"t": log_time, **ev})
+
+
+def _add_raw(raw: dict, unparsed: dict, topic: str, log_time: int, data: bytes) -> None:
+    """One `/can/<bus>` frame; one that is not such a frame is counted in `unparsed` and skipped."""
+    try:
+        d = json.loads(data)
+        row = (log_time, bytes(d["data"]), bool(d["is_fd"]), bool(d["is_extended"]))
+        fid = int(d["id"])
+        if not 0 <= fid < 1 << 29 or len(row[1]) > 64:
+            raise ValueError("not a CAN frame")
+    except (ValueError, KeyError, TypeError):
+        unparsed[topic] = unparsed.get(topic, 0) + 1
+        return
+    raw.setdefault(bus_of(topic), {}).setdefault(fid, []).append(row)
 
 
 def _frames_from_rows(raw: dict[str, dict[int, list]]) -> dict[str, dict[int, Frames]]:
@@ -283,6 +325,7 @@ def _load_stream(path: Path, fh, size: int, progress: Progress | None) -> Log:
     events: list[dict] = []
     topics: dict[int, str] = {}
     damaged: list[DamagedChunk] = []
+    unparsed: dict[str, int] = {}
     truncated = ""
     n_msgs, first_t, last_t = 0, 0, 0
     after_damage = False  # the message indexes after a damaged chunk name its channels
@@ -294,9 +337,9 @@ def _load_stream(path: Path, fh, size: int, progress: Progress | None) -> Log:
         first_t = min(first_t, rec.log_time) if first_t else rec.log_time
         last_t = max(last_t, rec.log_time)
         if topic.startswith(RAW_PREFIX):
-            _add_raw(raw, topic, rec.log_time, rec.data)
+            _add_raw(raw, unparsed, topic, rec.log_time, rec.data)
         elif topic == EVENTS_TOPIC:
-            events.append({"t": rec.log_time, **json.loads(rec.data)})
+            _add_event(events, unparsed, rec.log_time, rec.data)
         if progress is not None and n_msgs % 4096 == 0:
             progress(fh.tell(), size)
 
@@ -333,7 +376,7 @@ def _load_stream(path: Path, fh, size: int, progress: Progress | None) -> Log:
                 if rec.name == RUN_METADATA:
                     meta = dict(rec.metadata)
                 elif rec.name == STATS_METADATA:
-                    stats = {k: json.loads(v) for k, v in rec.metadata.items()}
+                    stats = _stats(rec.metadata)
             elif isinstance(rec, Attachment):
                 after_damage = False
                 att[rec.name] = bytes(rec.data)
@@ -347,7 +390,8 @@ def _load_stream(path: Path, fh, size: int, progress: Progress | None) -> Log:
         truncated = "log has no hil.stats: the recorder did not finalize it; the figures cover what is there"
     if not meta and not raw:
         raise HilError(f"{path}: not a bench log (no {RUN_METADATA} metadata and no /can channels)")
-    log = Log(path, meta, stats, att, events, truncated=truncated, damaged=damaged, t0_ns=first_t)
+    log = Log(path, meta, stats, att, events, truncated=truncated, damaged=damaged, t0_ns=first_t,
+              unparsed=unparsed)
     log.buses = _frames_from_rows(raw)
     return log
 

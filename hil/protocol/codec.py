@@ -295,6 +295,25 @@ class _Codec:
     def lookup(self, frame_id: int) -> _Layout | None:
         return self._by_id.get(frame_id)
 
+    def request_of(self, frame_id: int, data: bytes, is_remote: bool = False) -> _Layout | None:
+        """The message a frame requests (a drive's Get_*, see `DriveCodec`); None on this bus."""
+        return None
+
+    def kind_of(self, frame_id: int, length: int) -> str:
+        """What a frame of this id and payload length is, before any E2E check: "message" (its
+        DBC message, to decode), "request" (an empty frame asking a drive for that message),
+        "malformed" (a known id at a length its message refuses: never decoded as it) or
+        "unknown" (an id the DBC does not know). The recorder and the analysis sort by this."""
+        if frame_id not in self._by_id:
+            return "unknown"
+        if length == 0 and self.request_of(frame_id, b"") is not None:
+            return "request"
+        try:
+            self.layout_for(frame_id, length)
+        except DecodeError:
+            return "malformed"
+        return "message"
+
     def decode(self, frame_id: int, data: bytes) -> tuple[_Layout, dict]:
         """Decode one frame. Raises DecodeError (CrcError on a failed E2E check)."""
         lay = self.check(frame_id, data)

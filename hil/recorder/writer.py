@@ -4,8 +4,9 @@ contract, see DESIGN.md):
 - `/can/<bus>`: one message per raw frame {id, is_extended, is_fd, dlc, data};
   log_time is the receive timestamp (the kernel's where the backend gives one);
 - `/dbc/<bus>/<Message>`: the decoded signals of every frame the DBC knows, with units
-  in the JSON schema, so Foxglove plots them directly; frames failing the E2E check
-  are recorded raw, counted, and not decoded;
+  in the JSON schema, so Foxglove plots them directly; frames failing the E2E check, of
+  a length their message refuses, or of an unknown id are recorded raw, counted, and not
+  decoded;
 - `/hil/events`: start, stop, faults and mode changes;
 - metadata `hil.run` (versions, backends, mode, period, seed, config hash) and, at the
   end, `hil.stats` (frames per bus, corrupt frames, kernel drop counts);
@@ -30,7 +31,6 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from hil import __version__
 from hil import config as config_mod
-from hil.errors import DecodeError
 from hil.logfile.names import (
     CONFIG_YAML,
     CONTROL_DBC,
@@ -86,7 +86,8 @@ BYTE_TEXT = [str(b) for b in range(256)]  # a byte's JSON text, looked up: 2x fa
 class BusStats:
     frames: int = 0
     corrupt: int = 0
-    unknown: int = 0
+    unknown: int = 0  # frames of an id the DBC does not know
+    malformed: int = 0  # frames of a known id at a length its message refuses (`kind_of`)
     requests: int = 0  # RTR (or empty) requests for a drive's message: no payload to decode
     kernel_dropped: int = 0
     unrecorded_at_stop: int = 0  # still queued when the final drain ended (a lagging recorder)
@@ -192,16 +193,11 @@ class MCAPRecorder(can.Listener):
         codec, batch = self.codecs[bus_name], self._batch[bus_name]
         block = batch.block(frame_id, is_extended | is_fd << 1 | brs << 2, n)
         common = (self.stats[bus_name], batch, block, self._raw[bus_name].log, head)
-        if codec.lookup(frame_id) is None:
-            return (*common, "unknown", None)
-        try:
-            lay = codec.layout_for(frame_id, n)
-        except DecodeError:
-            if n == 0 and getattr(codec, "request_of", None) and codec.request_of(frame_id, b""):
-                return (*common, "requests", None)
-            return (*common, "corrupt", None)
+        kind = codec.kind_of(frame_id, n)
+        if kind != "message":
+            return (*common, {"unknown": "unknown", "request": "requests", "malformed": "malformed"}[kind], None)
         chan, tmpl, tick_at = self._dec[(bus_name, frame_id)]
-        return (*common, lay, (chan.log, tmpl, tick_at))
+        return (*common, codec.layout_for(frame_id, n), (chan.log, tmpl, tick_at))
 
     def _flush_packed(self, bus_name: str) -> None:
         if self._batch[bus_name].n:

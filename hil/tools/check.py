@@ -251,9 +251,9 @@ def write_junit(results: list[CheckResult], path: Path, suite: str) -> None:
 
 # ------------------------------------------------------------------ the log itself
 def integrity_results(report: dict) -> list[CheckResult]:
-    """Failures of the log itself, which no limit can pass: damaged chunks, a log cut short, and
-    fewer cycles than the run's scenario asked for (`run.cycles`, hil.run's `cycles`). Empty for
-    an intact, complete log (so its check lists only its limits)."""
+    """Failures of the log itself, which no limit can pass: damaged chunks, messages that do not
+    parse, a log cut short, and fewer cycles than the run's scenario asked for (`run.cycles`,
+    hil.run's `cycles`). Empty for an intact, complete log (so its check lists only its limits)."""
     out: list[CheckResult] = []
     integ = report.get("integrity") or {}
     damaged = integ.get("damaged_chunks") or []
@@ -264,6 +264,11 @@ def integrity_results(report: dict) -> list[CheckResult]:
                           for d in damaged[:4]) + (" ..." if len(damaged) > 4 else "")
         out.append(CheckResult("integrity.damaged_chunks", "integrity.damaged_chunks", "==", 0.0,
                                float(len(damaged)), False, f"the log has damaged chunks: {where}"))
+    unparsed = integ.get("unparsed_messages") or {}
+    if unparsed:
+        out.append(CheckResult("integrity.unparsed_messages", "integrity.unparsed_messages", "==", 0.0,
+                               float(sum(unparsed.values())), False, "the log has messages that do not parse: "
+                               + ", ".join(f"{n} on {t}" for t, n in unparsed.items())))
     if integ.get("truncated"):
         out.append(CheckResult("integrity.truncated", "integrity.truncated", "==", 0.0, 1.0, False,
                                "the log was cut short (no summary: the recorder did not finalize it)"))

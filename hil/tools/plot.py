@@ -439,22 +439,16 @@ def bus_load_windows(rd: RunData) -> dict[str, dict]:
     clock = rd.clock
     win_s = clock.window_s
     basis = "bench time (cycle × T)" if clock.cycles else "wall-clock time (no sample frames to count cycles by)"
-    bits = window_loads(rd, lambda _bus, _fid, fr, nominal, data_rate:
+    bits = window_loads(rd, lambda fr, nominal, data_rate:
                         frame_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate))
     out = {}
     for bus, by_id in sorted(rd.log.buses.items()):
         bc = rd.bus_cfg.get(bus, {})
         nominal = int(bc.get("bitrate") or 1_000_000)
         data_rate = bc.get("data_bitrate")
-        db = rd.dbs.get(bus)
         fams: dict[str, np.ndarray] = {}
-        for fid, acc in bits[bus].items():
-            name = "frames (no DBC)"
-            if db is not None:
-                try:
-                    name = family(db.get_message_by_frame_id(fid).name)
-                except KeyError:
-                    name = "unknown IDs"
+        for label, acc in bits[bus].items():
+            name = family(label) if bus in rd.codecs else "frames (no DBC)"
             fams[name] = fams[name] + acc if name in fams else acc.copy()
         full = len(next(iter(bits[bus].values()))) if bits[bus] else 0
         # as inspect's peak_load_pct: bits over the window's length in bench time

@@ -1,0 +1,114 @@
+"""Random frames on the control bus during a lockstep run (a bad cable, a misconfigured node):
+the run completes, the log reads, every odd frame is counted, and nothing of it is applied (the
+drive bus carries exactly what a clean run with the same data ID carries)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import drive_payloads, inspect_json, netns_prefix
+from tests.test_crosstalk import in_one_netns
+
+pytestmark = [pytest.mark.multiprocess,
+              pytest.mark.skipif(not netns_prefix(), reason="needs unshare -n: the fuzzer and the bench must "
+                                 "share a private network namespace")]
+
+DATA_ID = "0x5A17"
+UP = [sys.executable, "-m", "hil.cli", "up", "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "2",
+      "--data-id", DATA_ID]
+
+# Sends FRAMES random frames onto the control bus once the bench is up: a third on the bench's
+# own IDs (the resolved control DBC's), the rest on random 11- and 29-bit IDs, at random FD
+# lengths with random payloads. It tallies, as the bench's E2E rule sees them, what it sent:
+# malformed (a known ID at another length), corrupt (its length, a CRC that fails) and unknown.
+FUZZER = """
+    import json, random, subprocess, sys, threading, time
+    import can
+    from hil.errors import DecodeError
+    from hil.protocol.codec import ControlCodec, parse_data_id, resolve_control_db
+
+    cc = ControlCodec(resolve_control_db(3), parse_data_id({data_id!r}))
+    known = [m.frame_id for m in cc.db.messages]
+    ext = {{m.frame_id for m in cc.db.messages if m.is_extended_frame}}
+    p = subprocess.Popen({argv!r}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err, up = [], threading.Event()
+    def read_err():
+        for line in p.stderr:
+            err.append(line)
+            if "nodes up" in line:
+                up.set()
+        up.set()
+    threading.Thread(target=read_err, daemon=True).start()
+    sent = {{"malformed": 0, "corrupt": 0, "unknown": 0, "applied": 0}}
+    fuzzing_ended_first = False
+    if {fuzz!r} and up.wait(180) and p.poll() is None:
+        rng = random.Random(19)
+        bus = can.Bus(interface="hil_udp", channel="239.74.163.10", port=43120, fd=True)
+        for i in range({frames}):
+            if rng.random() < 1 / 3:
+                fid = rng.choice(known)
+            elif rng.random() < 0.2:
+                fid = rng.randrange(1 << 29)
+            else:
+                fid = rng.randrange(1 << 11)
+            is_ext = fid in ext or fid >= 1 << 11
+            data = bytes(rng.randrange(256) for _ in range(rng.choice(can.util.CAN_FD_DLC)))
+            bus.send(can.Message(arbitration_id=fid, is_extended_id=is_ext, is_fd=True, data=data))
+            kind = cc.kind_of(fid, len(data))
+            if kind == "message":
+                try:
+                    cc.check(fid, data)
+                    sent["applied"] += 1
+                except DecodeError:
+                    kind = "corrupt"
+            if kind != "message":
+                sent[kind] += 1
+            if i % 2:
+                time.sleep(0.001)
+        bus.shutdown()
+        fuzzing_ended_first = p.poll() is None
+    out, _ = p.communicate(timeout=300)
+    print(json.dumps({{"rc": p.returncode, "out": out, "err": "".join(err), "sent": sent,
+                      "fuzzing_ended_first": fuzzing_ended_first}}))
+"""
+
+
+def _run(out: Path, fuzz: bool) -> dict:
+    res = in_one_netns(FUZZER.format(data_id=DATA_ID, argv=[*UP, "--out", str(out)], fuzz=fuzz, frames=1200),
+                       timeout=400)
+    assert res["rc"] == 0, res["err"]
+    res["log"] = res["out"].strip().splitlines()[-1]
+    return res
+
+
+def test_random_frames_on_the_control_bus_are_counted_and_never_applied(tmp_path):
+    fuzzed = _run(tmp_path / "fuzzed", True)
+    assert fuzzed["fuzzing_ended_first"], "the run ended before the fuzzer: its frames are not all in the log"
+    sent = fuzzed["sent"]
+    assert sent["malformed"] > 100 and sent["corrupt"] > 10 and sent["unknown"] > 300, sent
+    assert sent["applied"] == 0, "a random frame passed the E2E check: change the fuzzer's seed"
+    clean = _run(tmp_path / "clean", False)
+
+    rep, ref = inspect_json(fuzzed["log"]), inspect_json(clean["log"])
+    assert rep["cycles"] == 2000
+    # every frame the fuzzer sent is in the log, counted as what it is
+    f = rep["frames"]
+    assert (f["malformed"], f["corrupt"], f["unknown_id"]) == (sent["malformed"], sent["corrupt"], sent["unknown"])
+    assert sum(rep["buses"]["control"]["malformed"].values()) == sent["malformed"]
+    assert f["lost"] == 0 and ref["frames"]["malformed"] == ref["frames"]["corrupt"] == 0
+    # the figures are those of the clean run: nothing malformed was decoded
+    assert rep["deviation"] == ref["deviation"]
+    assert rep["dob"] == ref["dob"]
+    # and nothing of it was applied: the drive bus is the clean run's, per ID
+    assert drive_payloads(Path(fuzzed["log"])) == drive_payloads(Path(clean["log"]))
+    # hil check reads it and judges it on the limits alone: the scenario's `frames.corrupt == 0`
+    # fails, nothing else does
+    from tests.conftest import run_hil
+
+    r = run_hil("check", fuzzed["log"], timeout=120)
+    failed = [ln for ln in r.stdout.splitlines() if ln.startswith("FAIL")]
+    assert r.returncode == 1 and len(failed) == 1 and failed[0].startswith("FAIL frames.corrupt"), r.stdout
+    assert "Traceback" not in r.stderr
