@@ -4,6 +4,8 @@ the library. This is the only layer that prints."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import sys
 import time
 import traceback
@@ -13,6 +15,9 @@ from typing import Annotated, Optional
 import typer
 
 from hil.errors import HilError
+
+STARTED = time.monotonic()  # the interpreter and the CLI are up: a node's start-up phases go on from here
+PROGRESS_S = 5.0  # `hil up` with stderr piped: a progress line this often
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="HIL bench for robot manipulators: DOB joint servos, a task-space controller and a "
@@ -71,18 +76,16 @@ def _load(ref: str, duration: float | None, seed: int | None):
     return cfg
 
 
-def _overrides(duration: float | None, seed: int | None) -> list[str]:
-    out = []
-    if duration is not None:
-        out += ["--duration", repr(duration)]
-    if seed is not None:
-        out += ["--seed", str(seed)]
-    return out
-
-
 @app.callback()
 def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False) -> None:
     STATE["debug"] = debug
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # the command handles Ctrl-C from here
+
+
+def _interrupted(*_a) -> None:
+    """Ctrl-C before a command runs (while the CLI starts): one line, nothing to clean up."""
+    os.write(2, b"hil: interrupted\n")
+    os._exit(130)
 
 
 @app.command()
@@ -113,11 +116,11 @@ def up(
                           "reproduce a lockstep run's frames byte for byte")] = None,
 ) -> None:
     """Start the whole bench, show live status, stop cleanly at the end or on Ctrl-C."""
-    from hil.runtime.spec import BenchSpec
-    from hil.kinematics import check_robot
-    from hil.runtime.supervisor import Supervisor
-
     try:
+        from hil.kinematics import check_robot
+        from hil.runtime.spec import BenchSpec
+        from hil.runtime.supervisor import Supervisor
+
         if engine not in ("processes", "inproc"):
             raise HilError(f"--engine {engine}: expected processes or inproc")
         if engine == "inproc" and (rt or no_emulator):
@@ -148,6 +151,7 @@ def up(
                    f"{'lockstep' if lockstep else 'realtime'}, {where}, data ID 0x{spec.data_id:04X}",
                    err=True)
         tty = sys.stderr.isatty()
+        shown = [-PROGRESS_S]
 
         def show(s: dict) -> None:
             line = f"cycle {s['cycle']}/{s['cycles']}  {s['rate']:.0f} cycles/s"
@@ -156,16 +160,21 @@ def up(
                          f"max {s['lat_max_ms']:.2f} ms")
             if tty:
                 typer.echo("\r" + line.ljust(100), nl=False, err=True)
+            elif s["cycle"] > 0 and time.monotonic() - shown[0] >= PROGRESS_S:
+                shown[0] = time.monotonic()  # piped (CI): a line when the cycles start, then every PROGRESS_S
+                typer.echo(f"hil: running: {line}", err=True)
 
         if engine == "inproc":
             from hil.runtime.inproc import InprocEngine
 
             res = InprocEngine(spec, path, show).run()
         else:
-            res = Supervisor(spec, scenario, _overrides(duration, seed), path, show, emulator=not no_emulator,
+            res = Supervisor(spec, path, show, emulator=not no_emulator,
                              on_started=lambda line: typer.echo(f"hil: {line}", err=True)).run()
     except HilError as err:
         _fail(err)
+    except KeyboardInterrupt:  # before the bench's own handlers: nothing was started
+        _fail(HilError("interrupted before the bench started: no log was written"), 130)
     if tty:
         typer.echo("", err=True)
     for ev in res.events:
@@ -176,6 +185,9 @@ def up(
     frames = res.stats.get("frames", {})
     typer.echo(f"hil: {res.reason}: {res.cycles}/{res.expected_cycles} cycles in {res.wall_s:.1f} s "
                f"({rate:.0f} cycles/s incl. start-up); frames {frames}", err=True)
+    if not res.path.exists():
+        typer.echo(f"hil: no log was written: the recorder had not created {res.path}", err=True)
+        raise typer.Exit(max(res.exit_code, 1))
     typer.echo(str(res.path))
     code = res.exit_code
     if res.expected_stop:
@@ -235,29 +247,15 @@ def node(
         cfg = _load(scenario, duration, seed)
         spec = BenchSpec.build(cfg, _bus_specs(bus), lockstep=lockstep, dob=not no_dob,
                                torque_enabled=not no_torque, data_id=_data_id(data_id))
-        if role == "recorder":
-            from hil.recorder.node import RecorderNode, _stdin_or_none
+        from hil.runtime.roles import make_node
 
-            n = RecorderNode(spec, out or Path("logs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap",
-                             events_in=_stdin_or_none())
-        elif role == "emulator":
-            from hil.emulator.node import EmulatorNode
-
-            n = EmulatorNode(spec, free_run=free_run, serve_after=serve_after, forever=duration is None and not
-                             serve_after)
-        elif role == "servo":
-            from hil.servo.node import ServoNode
-
-            if joint is None or not 0 <= joint < cfg.n_joints:
-                raise HilError(f"servo needs --joint 0..{cfg.n_joints - 1}")
-            n = ServoNode(spec, joint)
-        elif role == "controller":
-            from hil.controller.node import ControllerNode
-
-            n = ControllerNode(spec)
-        else:
-            raise HilError(f"unknown role {role!r}: expected recorder, emulator, servo or controller")
+        n = make_node(role, spec, joint=joint,
+                      out=out or Path("logs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap",
+                      events_in=None if sys.stdin is None or sys.stdin.isatty() else sys.stdin,
+                      free_run=free_run, serve_after=serve_after,
+                      forever=duration is None and not serve_after)
         n.rt = rt
+        n.t_started = STARTED
         code = n.main()
     except HilError as err:
         _fail(err, 3)
@@ -381,6 +379,7 @@ def doctor() -> None:
 
 
 def main() -> None:
+    signal.signal(signal.SIGINT, _interrupted)
     try:
         app()
     except KeyboardInterrupt:

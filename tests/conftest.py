@@ -8,6 +8,8 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
+import time
 from functools import lru_cache
 
 import pytest
@@ -27,17 +29,52 @@ def hil_argv(*args: str) -> list[str]:
 
 
 class Bench:
-    """A started command in its own session, killed (the whole group) if the test fails."""
+    """A started command in its own session, killed (the whole group) if the test fails. Its
+    stdout and stderr are read as they come, so a test can wait for a line (`wait_for`)."""
 
     def __init__(self, argv: list[str]):
         self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   start_new_session=True)
+        self.out: list[str] = []
+        self.err: list[str] = []
+        self._new_line = threading.Condition()
+        self._readers = [threading.Thread(target=self._read, args=(f, buf), daemon=True)
+                         for f, buf in ((self.p.stdout, self.out), (self.p.stderr, self.err))]
+        for t in self._readers:
+            t.start()
+
+    def _read(self, stream, buf: list[str]) -> None:
+        for line in iter(stream.readline, ""):
+            with self._new_line:
+                buf.append(line)
+                self._new_line.notify_all()
+        with self._new_line:
+            self._new_line.notify_all()
+
+    def wait_for(self, text: str, timeout: float = 120) -> str:
+        """The first stderr line holding `text`, once it is there; fails at `timeout`, or at once
+        if the command ends without it. The timeout only bounds the wait."""
+        deadline = time.monotonic() + timeout
+        with self._new_line:
+            while True:
+                line = next((ln for ln in self.err if text in ln), None)
+                if line is not None:
+                    return line
+                ended = self.p.poll() is not None and not any(t.is_alive() for t in self._readers)
+                left = deadline - time.monotonic()
+                if ended or left <= 0:
+                    pytest.fail(f"no {text!r} on stderr ({'it ended' if ended else f'{timeout:.0f} s'}): "
+                                + "".join(self.err))
+                self._new_line.wait(min(left, 0.5))
 
     def wait(self, timeout: float = 180) -> subprocess.CompletedProcess:
         try:
-            out, err = self.p.communicate(timeout=timeout)
+            self.p.wait(timeout=timeout)
+            for t in self._readers:
+                t.join(timeout=30)
         finally:
             self.kill()
+        out, err = "".join(self.out), "".join(self.err)
         return subprocess.CompletedProcess(self.p.args, self.p.returncode, out, err)
 
     def signal(self, sig: int) -> None:

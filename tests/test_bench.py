@@ -99,10 +99,7 @@ def test_auto_picks_udp_here(tmp_path):
 
 def test_ctrl_c_leaves_a_finalized_log(tmp_path, bench):
     b = bench("up", "paper-fig15", "--bus", "udp", "--duration", "30", "--out", str(tmp_path))
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not list(tmp_path.glob("*.mcap")):
-        time.sleep(0.2)
-    time.sleep(3.0)  # let it run
+    b.wait_for("hil: running: cycle")  # the cycles are on
     t = time.monotonic()
     b.p.send_signal(signal.SIGINT)
     r = b.wait(30)
@@ -115,6 +112,38 @@ def test_ctrl_c_leaves_a_finalized_log(tmp_path, bench):
     assert not any("early" in w for w in rep["warnings"]), rep["warnings"]
     assert "bench_interrupted" in [e["event"] for e in rep["events"]]
     assert_accrefs_answer_jointstates(Path(path))
+
+
+@pytest.mark.parametrize("when", ["first line", "log created"])
+def test_ctrl_c_while_starting_leaves_a_finalized_log_or_says_none_was_written(tmp_path, bench, when):
+    """SIGINT during start-up, as soon as `hil up` says what it runs, or once the recorder has
+    created the file: the log is finalized, its stop event says why, and its path is printed;
+    or, where no file exists yet, one line says that no log was written."""
+    b = bench("up", "paper-fig15", "--bus", "udp", "--duration", "30", "--out", str(tmp_path))
+    b.wait_for("data ID")
+    if when == "log created":
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.glob("*.mcap")):
+            assert b.p.poll() is None and time.monotonic() < deadline, "".join(b.err)
+            time.sleep(0.01)
+    b.signal(signal.SIGINT)
+    r = b.wait(60)
+    assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+    logs = list(tmp_path.glob("*.mcap"))
+    if not r.stdout.strip():
+        assert "no log was written" in r.stderr and not logs, (r.stderr, logs)
+        assert len([ln for ln in r.stderr.splitlines() if "no log was written" in ln]) == 1
+        return
+    (path,) = logs
+    assert r.stdout.strip().splitlines()[-1] == str(path)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary() is not None  # finalized
+        stops = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/events"])
+                 if json.loads(m.data)["event"] == "stop"]
+    assert len(stops) == 1 and "interrupted" in stops[0]["reason"], stops
+    if when == "log created":
+        assert stops[0]["reason"] == "interrupted while starting" or "running" in r.stderr, r.stderr
 
 
 def assert_accrefs_answer_jointstates(path: Path) -> None:
@@ -134,17 +163,9 @@ def assert_accrefs_answer_jointstates(path: Path) -> None:
 
 def test_dead_node_stops_the_bench_with_its_name(tmp_path, bench):
     b = bench("up", "paper-fig15", "--bus", "udp", "--duration", "30", "--out", str(tmp_path))
-    sup = b.p.pid
-    victim = None
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and victim is None:
-        time.sleep(0.3)
-        for child in _children(sup):
-            if b"servo" in Path(f"/proc/{child}/cmdline").read_bytes() and b"1\x00" in \
-                    Path(f"/proc/{child}/cmdline").read_bytes().split(b"--joint\x00")[-1]:
-                victim = child
-    assert victim is not None
-    time.sleep(2.0)
+    b.wait_for("hil: running: cycle")  # the cycles are on
+    victim = next(child for child in _children(b.p.pid)
+                  if Path(f"/proc/{child}/comm").read_text().strip() == "hil-servo1")
     import os
 
     os.kill(victim, signal.SIGKILL)

@@ -97,16 +97,17 @@ def test_a_bus_that_carries_traffic_is_refused_in_one_line(tmp_path):
     res = in_one_netns(f"""
         import json, subprocess, threading, time
         import can
-        stop = threading.Event()
+        stop, talking = threading.Event(), threading.Event()
         def talk():
             bus = can.Bus(interface="hil_udp", channel="239.74.163.10", port=43120, fd=True)
             while not stop.is_set():
                 bus.send(can.Message(arbitration_id=0x701, data=bytes(12), is_fd=True))
-                time.sleep(0.01)
+                talking.set()
+                time.sleep(0.01)  # the heartbeat's period, not a wait
             bus.shutdown()
         t = threading.Thread(target=talk)
         t.start()
-        time.sleep(0.2)
+        assert talking.wait(60)
         r = subprocess.run({[*UP, "--lockstep", "--bus", "udp", "--out", str(tmp_path / "x")]!r},
                            capture_output=True, text=True, timeout=120)
         stop.set()

@@ -82,11 +82,8 @@ def test_an_inproc_run_stopped_midway_leaves_a_finalized_log(bench, tmp_path, ho
 
     b = bench("up", "paper-fig15", "--engine", "inproc", "--lockstep", "--duration", "600",
               "--out", str(tmp_path))
-    deadline = time.monotonic() + 120
-    while not list(tmp_path.glob("*.mcap")) and time.monotonic() < deadline and b.p.poll() is None:
-        time.sleep(0.2)
-    time.sleep(2.0)  # well into the cycles (600 s of them take minutes)
-    assert b.p.poll() is None, b.p.stderr.read()
+    b.wait_for("hil: running: cycle")  # the cycles are on (600 s of them take minutes)
+    assert b.p.poll() is None, "".join(b.err)
     if how == "ctrl-c":
         b.signal(signal.SIGINT)
     else:

@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -27,15 +26,15 @@ WATCHDOG_S = CFG.emulator.drive.watchdog_timeout_s
 EXIT_S = 0.5
 
 
-def _children(pid: int) -> dict[int, list[str]]:
+def _children(pid: int) -> dict[int, str]:
     out = {}
     for d in os.listdir("/proc"):
         if d.isdigit():
             try:
                 with open(f"/proc/{d}/stat") as fh:
                     ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
-                with open(f"/proc/{d}/cmdline") as fh:
-                    cmd = fh.read().split("\0")
+                with open(f"/proc/{d}/comm") as fh:
+                    cmd = fh.read().strip()  # hil-<node>, as the supervisor names its forked nodes
             except (OSError, IndexError, ValueError):
                 continue
             if ppid == pid:
@@ -44,33 +43,24 @@ def _children(pid: int) -> dict[int, list[str]]:
 
 
 def _node_pid(sup: int, role: str, joint: int | None = None) -> int | None:
-    for pid, cmd in _children(sup).items():
-        if "node" in cmd and role in cmd and (joint is None or cmd[cmd.index("--joint") + 1] == str(joint)):
-            return pid
-    return None
+    name = f"hil-{role}{'' if joint is None else joint}"
+    return next((pid for pid, comm in _children(sup).items() if comm == name), None)
 
 
 def kill_run(out: Path, role: str, joint: int | None = None) -> tuple[int, float, str, Path]:
     """A realtime fig15 run with `role` killed (SIGKILL) half a second into its cycles."""
     b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "8", "--out", str(out)))
-    err: list[str] = []
-    reader = threading.Thread(target=lambda: err.extend(iter(b.p.stderr.readline, "")), daemon=True)
-    reader.start()
     try:
-        deadline = time.monotonic() + 90
-        while not any("nodes up, running" in line for line in err):  # the cycles are on
-            assert b.p.poll() is None and time.monotonic() < deadline, "".join(err)
-            time.sleep(0.02)
-        time.sleep(0.5)
+        b.wait_for("hil: running: cycle")  # the cycles are on
         os.kill(_node_pid(b.p.pid, role, joint), signal.SIGKILL)
         t_kill = time.monotonic()
         b.p.wait(timeout=60)
         exit_s = time.monotonic() - t_kill
-        reader.join(timeout=10)
-        stdout = b.p.stdout.read()
-    finally:
+    except BaseException:
         b.kill()
-    return b.p.returncode, exit_s, "".join(err), Path(stdout.strip().splitlines()[-1])
+        raise
+    r = b.wait(60)
+    return r.returncode, exit_s, r.stderr, Path(r.stdout.strip().splitlines()[-1])
 
 
 def inspect(path: Path) -> dict:
@@ -159,16 +149,9 @@ def test_a_killed_supervisor_leaves_no_node_running_and_a_finalized_log(tmp_path
     from mcap.reader import make_reader
 
     b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "600", "--out", str(tmp_path)))
-    err: list[str] = []
-    reader = threading.Thread(target=lambda: err.extend(iter(b.p.stderr.readline, "")), daemon=True)
-    reader.start()
-    nodes: dict[int, list[str]] = {}
+    nodes: dict[int, str] = {}
     try:
-        deadline = time.monotonic() + 90
-        while not any("nodes up, running" in line for line in err):
-            assert b.p.poll() is None and time.monotonic() < deadline, "".join(err)
-            time.sleep(0.02)
-        time.sleep(0.5)
+        b.wait_for("hil: running: cycle")  # the cycles are on
         nodes = _children(b.p.pid)
         assert len(nodes) == 6, nodes
         os.kill(b.p.pid, signal.SIGKILL)

@@ -96,7 +96,8 @@ def test_random_frames_on_the_control_bus_are_counted_and_never_applied(tmp_path
     assert rep["cycles"] == 2000
     # every frame the fuzzer sent is in the log, counted as what it is
     f = rep["frames"]
-    assert (f["malformed"], f["corrupt"], f["unknown_id"]) == (sent["malformed"], sent["corrupt"], sent["unknown"])
+    assert (f["malformed"], f["corrupt"], f["unknown_id"]) == \
+        (sent["malformed"], sent["corrupt"], sent["unknown"])
     assert sum(rep["buses"]["control"]["malformed"].values()) == sent["malformed"]
     assert f["lost"] == 0 and ref["frames"]["malformed"] == ref["frames"]["corrupt"] == 0
     # the figures are those of the clean run: nothing malformed was decoded

@@ -92,7 +92,8 @@ ODD = {
                                         "data": [1]}).encode(), 1),
     "packed: bad magic": lambda w, c: w.add_message(c["/hil/packed/control"], 1, b"XXXX\x01\x00\x00\x00", 1),
     "packed: a block longer than the message": lambda w, c: w.add_message(
-        c["/hil/packed/drive"], 1, b"HPK2\x01\x00\x00\x00" + bytes([0x29, 0, 0, 0, 0, 8]) + b"\xff\xff\xff\x0f", 1),
+        c["/hil/packed/drive"], 1,
+        b"HPK2\x01\x00\x00\x00" + bytes([0x29, 0, 0, 0, 0, 8]) + b"\xff\xff\xff\x0f", 1),
     "packed: frames of a known id at odd lengths": lambda w, c: w.add_message(
         c["/hil/packed/control"], 1, b"HPK2\x02\x00\x00\x00"
         + bytes([0x20, 1, 0, 0, 6, 3]) + b"\x01\x00\x00\x00" + (10).to_bytes(8, "little") + bytes(3)
@@ -109,7 +110,8 @@ def test_odd_records_in_a_well_formed_file(real_log, tmp_path, kind):
     assert rep is not None, kind  # one odd record never makes the whole log unreadable
     assert rep["cycles"] == ref["cycles"] and rep["deviation"] == ref["deviation"], kind
     if kind.startswith("packed: frames"):
-        assert rep["frames"]["malformed"] == 2 and rep["buses"]["control"]["malformed"] == {"JointState_J0": 2}
+        assert rep["frames"]["malformed"] == 2
+        assert rep["buses"]["control"]["malformed"] == {"JointState_J0": 2}
     else:
         assert rep["integrity"]["unparsed_messages"], kind
         assert any("do not parse" in w for w in rep["warnings"]), rep["warnings"]
@@ -124,8 +126,8 @@ def test_hil_inspect_never_prints_a_traceback(real_log, tmp_path):
             data[rng.randrange(len(data))] = rng.randrange(256)
         bad = tmp_path / f"b{i}.mcap"
         bad.write_bytes(bytes(data[: len(data) - i * 997]))
-        r = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", "--json", str(bad)], capture_output=True,
-                           text=True, timeout=120)
+        r = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", "--json", str(bad)],
+                           capture_output=True, text=True, timeout=120)
         assert "Traceback" not in r.stderr, r.stderr
         assert r.returncode in (0, 2), r.stderr
         if r.returncode == 0:

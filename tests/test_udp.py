@@ -57,15 +57,14 @@ rx = can.Bus(interface="hil_udp", channel="239.74.163.52", port=45003,
                           {"can_id": 0x1FFF0001, "can_mask": 0x1FFFFFFF, "extended": True}])
 for i in (0x100, 0x101, 0x05, 0x1FFF0001, 0x1FFF0002, 0xC8):
     tx.send(can.Message(arbitration_id=i, is_extended_id=i > 0x7FF, data=b"x"))
-import time; time.sleep(0.1)
-rx._rx.setblocking(False)
+tx.send(can.Message(arbitration_id=0x101, is_extended_id=False, data=b"end"))  # in order: the last
+rx._rx.settimeout(30)  # a bound: the sentinel ends the wait
 got = []
 while True:
-    try:
-        d = rx._rx.recv(1024)  # below python-can's user-space filter: what the kernel let through
-    except BlockingIOError:
+    d = __import__("msgpack").unpackb(rx._rx.recv(1024))  # below python-can's user-space filter
+    if d["data"] == b"end":
         break
-    got.append(hex(__import__("msgpack").unpackb(d)["arbitration_id"]))
+    got.append(hex(d["arbitration_id"]))
 print(" ".join(got))
 """)
     assert out.split() == ["0x101", "0x1fff0001"]
@@ -102,7 +101,7 @@ def test_bulk_receive_gives_what_recv_gives():
     """recv_frames (the recorder's path) and recv see the same frames, fields and kernel
     receive times; a bus's own frames are skipped by both."""
     out = _run_in_netns("""
-import can, json, time
+import can, json, select, time
 from hil.recorder.node import queued_frames
 a, b, c = (can.Bus(interface="hil_udp", channel="239.74.163.54", port=45005) for _ in range(3))
 msgs = [can.Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=False),
@@ -112,12 +111,16 @@ msgs = [can.Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=F
 for m in msgs:
     a.send(m)
 c.send(can.Message(arbitration_id=0x55, data=b"x"))  # c's own: b gets it, c does not
-time.sleep(0.05)
+a.send(can.Message(arbitration_id=0x7EE, data=b"end"))  # in order: the last; ends the waits below
 slow = []
-while (m := b.recv(timeout=0.0)) is not None:
+while (m := b.recv(timeout=30)) is not None and m.arbitration_id != 0x7EE:
     slow.append((m.timestamp * 1e9, m.arbitration_id, m.is_extended_id, m.is_fd, m.bitrate_switch,
                  bytes(m.data).hex()))
-bulk = [(t, i, e, f, s, d.hex()) for t, i, e, f, s, d in queued_frames(c, 100)]
+bulk, t_end = [], time.monotonic() + 30  # a bound
+while not any(f[1] == 0x7EE for f in bulk) and time.monotonic() < t_end:
+    select.select([c.fileno()], [], [], 1.0)
+    bulk += [(t, i, e, f, s, d.hex()) for t, i, e, f, s, d in queued_frames(c, 100)]
+bulk = [f for f in bulk if f[1] != 0x7EE]
 print(json.dumps({"slow": slow, "bulk": bulk, "left": len(c.recv_frames(100))}))
 for x in (a, b, c):
     x.shutdown()

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import select
-import sys
 import time
 from pathlib import Path
 from typing import IO
@@ -152,6 +151,3 @@ class RecorderNode(Node):
                               frames={n: s.frames for n, s in self.rec.stats.items()},
                               corrupt={n: s.corrupt for n, s in self.rec.stats.items()})
 
-
-def _stdin_or_none() -> IO[str] | None:
-    return None if sys.stdin is None or sys.stdin.isatty() else sys.stdin

@@ -39,6 +39,7 @@ from hil.servo.core import ServoCore
 
 HOP_S = 1e-6  # virtual time a delivered frame takes
 STATUS_S = 0.5  # wall-clock seconds between progress lines
+DELIVER_BATCH = 4096  # frames delivered between two looks at the status clock (about 200 cycles)
 
 
 class InprocEngine:
@@ -96,13 +97,16 @@ class InprocEngine:
         self._collect(core)
 
     def _deliver(self, poll: bool = True) -> None:
-        """Every queued frame, in order, to the recorder and to each core that receives it;
-        without `poll` (at a stop) the cores take the frames in but act on nothing more, so
-        the queue drains."""
+        """The queued frames, in order, to the recorder and to each core that receives it: in
+        a run, up to DELIVER_BATCH of them (in lockstep the queue never empties, and the run's
+        loop has its status to give); without `poll` (at a stop) every one, the cores taking
+        the frames in but acting on nothing more, so the queue drains."""
         queue, routes, record, collect = self.queue, self.routes, self.recorder.record, self._collect
         emu, T, wall0 = self.emulator, self.spec.cfg.period_s, self.wall0
         now = self.now
-        while queue:
+        left = DELIVER_BATCH if poll else -1
+        while queue and left:
+            left -= 1
             bus, msg = queue.popleft()
             now += HOP_S
             if self.t_run is not None:

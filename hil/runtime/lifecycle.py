@@ -127,6 +127,7 @@ def is_fresh(msg: can.Message, period_s: float) -> bool:
 
 
 SUPERVISOR_ENV = "HIL_SUPERVISOR_PID"  # set by the supervisor for the nodes it starts
+GATE_ENV = "HIL_START_GATE"  # set by the supervisor: once ready, wait for "go" on stdin
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
@@ -159,6 +160,10 @@ class Node:
         self.cycle = 0
         self.rt = False  # --rt: SCHED_FIFO, affinity and locked memory where permitted
         self.rt_cpus: set[int] | None = None
+        # start-up phases (monotonic): the interpreter up (`hil.cli.STARTED`), the node built
+        # (imports, config, DBCs), then ready (buses open)
+        self.t_started: float | None = None
+        self.t_created = time.monotonic()
 
     @property
     def role(self) -> str:
@@ -212,6 +217,17 @@ class Node:
             except Exception:
                 pass
 
+    def _gate(self) -> bool:
+        """Wait for the supervisor's "go" (stdin), which it sends once every node is ready: the
+        nodes start up in parallel, and none sends before all are subscribed. False when the
+        node is stopped, or the supervisor gone, first."""
+        import select
+
+        while not self.stop:
+            if select.select([sys.stdin], [], [], 0.05)[0]:
+                return sys.stdin.readline().strip() == "go"
+        return False
+
     def main(self) -> int:
         """Run the whole lifecycle. Returns the exit code; faults are reported, then re-raised."""
         stop_with_supervisor()
@@ -225,7 +241,11 @@ class Node:
             # of the cyclic GC's scans, which otherwise walk it again and again in the loop
             gc.collect()
             gc.freeze()
-            self.status.event("ready")  # buses open and subscribed: the next node may start
+            # buses open and subscribed: the bench may start
+            self.status.event("ready", t_started=self.t_started, t_created=self.t_created,
+                              t_ready=time.monotonic())
+            if os.environ.get(GATE_ENV) and not self._gate():
+                return 0  # stopped before the start
             self.activate()
             self.run()
             return 0

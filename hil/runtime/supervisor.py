@@ -1,11 +1,13 @@
 """`hil up`: start the bench's processes, supervise them, stop them in order.
 
-Start order: recorder, emulator, servos, controller (each waits for the previous to be
-ready, i.e. subscribed to its buses). Stop order is the reverse. Every node reports a
-JSON status line at least every 0.2 s on its stdout; a node that exits with an error or
-goes silent for `runtime.heartbeat_timeout_s` stops the bench with a message naming the
-node and its cycle. Events from the nodes are forwarded to the recorder's stdin so they
-land in `/hil/events`.
+Start: every node is forked at once (`hil.runtime.spawn`), each importing only its role's
+modules; each reports `ready` once subscribed to its buses. The recorder records from then
+on; the others wait for a "go" on stdin, which they get, in the order emulator, servos,
+controller, once every node is ready: nothing is sent before everyone listens. Stop order is
+the reverse. Every node reports a JSON status line at least every 0.2 s on its stdout; a
+node that exits with an error or goes silent for `runtime.heartbeat_timeout_s` stops the
+bench with a message naming the node and its cycle. Events from the nodes are forwarded to
+the recorder's stdin so they land in `/hil/events`.
 """
 
 from __future__ import annotations
@@ -14,8 +16,6 @@ import json
 import os
 import selectors
 import signal
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +23,8 @@ from typing import Callable
 
 from hil.errors import HilError
 from hil.runtime.faults import stopping_nodes
-from hil.runtime.lifecycle import SUPERVISOR_ENV
+from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV
+from hil.runtime.spawn import NodeProcess, fork_node
 from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
 
@@ -32,18 +33,24 @@ SEND_ONLY_ID = 0x7FF  # the supervisor's drive socket only sends: its filter pas
 RECORDER_GRACE_S = 5.0  # the recorder drains (at most 3.2 s) and finalizes; never cut that short
 
 
-def node_env() -> dict[str, str]:
+def node_env(gated: bool) -> dict[str, str]:
     """The nodes' matrices are 3x3 to 6x6: BLAS worker threads would only spin and take the
     CPU the loop needs (seen in a profile as blas_thread_server), so BLAS runs single-threaded.
-    And a node stops when this process dies (`lifecycle.stop_with_supervisor`)."""
-    return {**os.environ, **{k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")},
-            SUPERVISOR_ENV: str(os.getpid())}
+    A node stops when this process dies (`lifecycle.stop_with_supervisor`), and a `gated` one
+    waits for "go" once ready (`Node._gate`)."""
+    env = {**os.environ, **{k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")},
+           SUPERVISOR_ENV: str(os.getpid())}
+    if gated:
+        env[GATE_ENV] = "1"
+    else:
+        env.pop(GATE_ENV, None)
+    return env
 
 
 @dataclass
 class Proc:
     name: str
-    popen: subprocess.Popen
+    popen: NodeProcess
     buf: bytes = b""
     last_beat: float = field(default_factory=time.monotonic)
     cycle: int = 0
@@ -54,6 +61,8 @@ class Proc:
     role: str = ""
     joint: int | None = None
     pidfd: int | None = None  # readable when the process has exited: death is seen at once
+    t_spawn: float = field(default_factory=time.monotonic)
+    startup: dict = field(default_factory=dict)  # its start-up phases (s), from its `ready`
 
 
 @dataclass
@@ -73,37 +82,10 @@ class RunResult:
         return 0 if self.ok else 1
 
 
-def node_argv(role: str, ref: str, spec: BenchSpec, overrides: list[str], joint: int | None = None,
-              out: Path | None = None) -> list[str]:
-    from hil.transport.bus import spec_of
-
-    argv = [sys.executable, "-m", "hil.cli", "node", role, ref, *overrides]
-    for name, rb in spec.buses.items():
-        argv += ["--bus", f"{name}={spec_of(rb)}"]  # udp: the group and the port
-    if spec.data_id is not None:
-        argv += ["--data-id", f"0x{spec.data_id:04X}"]
-    if spec.lockstep:
-        argv.append("--lockstep")
-    if not spec.dob:
-        argv.append("--no-dob")
-    if not spec.torque_enabled:
-        argv.append("--no-torque")
-    if spec.rt:
-        argv.append("--rt")
-    if joint is not None:
-        argv += ["--joint", str(joint)]
-    if role == "emulator":
-        argv.append("--serve-after")
-    if out is not None:
-        argv += ["--out", str(out)]
-    return argv
-
-
 class Supervisor:
-    def __init__(self, spec: BenchSpec, ref: str, overrides: list[str], path: Path,
-                 on_status: Callable[[dict], None] | None = None, emulator: bool = True,
-                 on_started: Callable[[str], None] | None = None):
-        self.spec, self.ref, self.overrides, self.path = spec, ref, overrides, path
+    def __init__(self, spec: BenchSpec, path: Path, on_status: Callable[[dict], None] | None = None,
+                 emulator: bool = True, on_started: Callable[[str], None] | None = None):
+        self.spec, self.path = spec, path
         self.on_status = on_status or (lambda _s: None)
         self.on_started = on_started or (lambda _s: None)
         self.emulator = emulator
@@ -117,10 +99,9 @@ class Supervisor:
 
     # -------------------------------------------------------------- processes
     def _spawn(self, name: str, role: str, joint: int | None = None) -> Proc:
-        argv = node_argv(role, self.ref, self.spec, self.overrides, joint,
-                         self.path if role == "recorder" else None)
-        p = subprocess.Popen(argv, stdout=subprocess.PIPE, stdin=subprocess.PIPE if role == "recorder" else
-                             subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True, env=node_env())
+        # stdin: the recorder's events, the others' "go"
+        p = fork_node(name, role, self.spec, node_env(gated=role != "recorder"), joint=joint,
+                      out=self.path if role == "recorder" else None)
         os.set_blocking(p.stdout.fileno(), False)
         proc = Proc(name, p, role=role, joint=joint)
         self.sel.register(p.stdout, selectors.EVENT_READ, proc)
@@ -177,6 +158,7 @@ class Supervisor:
                 elif msg.get("type") == "event":
                     if msg["event"] == "ready":
                         proc.ready = True
+                        proc.startup = startup_phases(proc.t_spawn, msg)
                     elif msg["event"] == "finalized":
                         proc.finalized = msg
                     else:
@@ -229,17 +211,25 @@ class Supervisor:
                        **({"estop_axis": estop} if estop is not None else {})})
 
     def _wait_ready(self, proc: Proc, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
+        deadline = proc.t_spawn + timeout
         while not proc.ready:
             self._pump(0.05)
+            if self._stop_requested:  # first: a Ctrl-C between a fork and its setsid reaches that node too
+                raise HilError("interrupted while starting")
             why = self._check()
             if why:
                 raise HilError(why)
-            if self._stop_requested:
-                raise HilError("interrupted while starting")
             if time.monotonic() > deadline:
                 raise HilError(f"{proc.name} did not become ready within {timeout:.0f} s")
-            proc.last_beat = time.monotonic()  # starting nodes are not yet heartbeating
+            for p in self.procs:
+                p.last_beat = time.monotonic()  # starting (and gated) nodes are not yet heartbeating
+
+    def _go(self, proc: Proc) -> None:
+        try:
+            proc.popen.stdin.write(b"go\n")
+            proc.popen.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass  # it died: `_check` names it
 
     @staticmethod
     def _signal(p: Proc, sig: int) -> bool:
@@ -312,16 +302,23 @@ class Supervisor:
             order.append(("controller", "controller", None))
             try:
                 for name, role, joint in order:
-                    self._wait_ready(self._spawn(name, role, joint))
-                    if name == "recorder" and not self.emulator:
+                    self._spawn(name, role, joint)
+                for p in self.procs:
+                    self._wait_ready(p)
+                    if p.role == "recorder" and not self.emulator:
                         self.wait_for_drives()
             except HilError as err:
-                if self.fault_proc is None:
+                if self.fault_proc is None and not self._stop_requested:
                     raise
-                self.reason = str(err)  # a node died while starting: the same safe stop
+                self.reason = str(err)  # a node died, or Ctrl-C, while starting: the same safe stop
                 return self._stopped(n, t_start, 0)
+            t_ready, t_go_ns = time.monotonic(), time.time_ns()
+            for p in self.procs[1:]:
+                self._go(p)
             self._forward({"event": "bench_started", "node": "supervisor", "mode":
-                           "lockstep" if self.spec.lockstep else "realtime", "cycles": n})
+                           "lockstep" if self.spec.lockstep else "realtime", "cycles": n,
+                           "startup": {"ready_s": round(t_ready - self.procs[0].t_spawn, 4), "t_go_ns": t_go_ns,
+                                       "nodes": {p.name: p.startup for p in self.procs}}})
             self.on_started(f"all {len(self.procs)} nodes up, running")
             workers = self._role("servo") + self._role("controller")
             emu = next(iter(self._role("emulator")), None)
@@ -368,8 +365,8 @@ class Supervisor:
         """The end of a run, however it ended: the safe stop, the nodes stopped, the result."""
         self._safe_stop(self.reason)
         if not ok:
-            self._forward({"event": "bench_fault" if self.reason != "interrupted (Ctrl-C)" else
-                           "bench_interrupted", "node": "supervisor", "message": self.reason})
+            self._forward({"event": "bench_interrupted" if self._stop_requested else "bench_fault",
+                           "node": "supervisor", "message": self.reason})
         else:
             self._forward({"event": "bench_complete", "node": "supervisor", "cycles": n})
         self._stop_nodes()
@@ -419,3 +416,13 @@ class Supervisor:
                 "stale": stale, "lat_p50_ms": max((f.get("lat_p50_ms", 0.0) for f in servos), default=0.0),
                 "lat_max_ms": max((f.get("lat_max_ms", 0.0) for f in servos), default=0.0),
                 "frames": self._recorder().fields.get("frames", {}) if self._recorder() else {}}
+
+
+def startup_phases(t_spawn: float, ready: dict) -> dict:
+    """A node's start-up, from its `ready` event (monotonic times, one clock for all processes):
+    spawn (fork, exec, interpreter, the CLI), imports (the role's modules, config, DBCs), bus
+    open (the node's configure: buses subscribed, models built)."""
+    t0, t1, t2 = ready.get("t_started"), ready.get("t_created"), ready.get("t_ready")
+    if None in (t0, t1, t2):
+        return {}
+    return {"spawn_s": round(t0 - t_spawn, 4), "imports_s": round(t1 - t0, 4), "bus_open_s": round(t2 - t1, 4)}
