@@ -39,6 +39,7 @@ class PlantJoint(_Strict):
     ripple: NonNeg = 0.0  # relative torque ripple amplitude
     ripple_per_rev: int = Field(6, ge=0)  # ripple periods per motor revolution
     encoder_cpr: int = Field(16384, ge=16)  # counts per motor revolution
+    encoder_noise_counts: NonNeg = 0.0  # std dev of Gaussian noise on each encoder reading (counts; seeded)
     torque_limit_motor: Pos | None = None  # N m at the motor; None = tau_max / gear
 
 
@@ -119,6 +120,60 @@ class Contact(_Strict):
     t_off: Pos = 1e9
 
 
+class Waveform(_Strict):
+    """A disturbance's time course w(t), on the run's clock (cycle k at k T), zero outside
+    [start_s, stop_s). `amplitude` scales it; `w_rad_s` gives its frequencies, by kind:
+    step: none; sine: [w]; multisine: [w1, ..., wn], each at `amplitude`, Schroeder phases
+    (a low crest factor); chirp: [w0, w1], a linear sweep over [start_s, stop_s) (stop_s
+    finite); noise: [w_lo, w_hi], band-limited noise of RMS `amplitude` (64 seeded random-
+    phase sines across the band)."""
+
+    kind: Literal["step", "sine", "multisine", "chirp", "noise"]
+    amplitude: float
+    w_rad_s: list[Pos] = []
+    start_s: NonNeg = 0.0
+    stop_s: Pos = 1e9
+
+    @model_validator(mode="after")
+    def _frequencies(self):
+        need = {"step": (0, 0), "sine": (1, 1), "multisine": (1, 10_000), "chirp": (2, 2), "noise": (2, 2)}
+        lo, hi = need[self.kind]
+        if not lo <= len(self.w_rad_s) <= hi:
+            more = "" if lo == hi else " or more"
+            raise ValueError(f"{lo}{more} frequencies in w_rad_s for a {self.kind}, got {len(self.w_rad_s)}")
+        if self.kind == "chirp" and self.stop_s >= 1e9:
+            raise ValueError("a finite stop_s for a chirp (it sweeps from start_s to stop_s)")
+        if self.kind == "noise" and self.w_rad_s[0] >= self.w_rad_s[1]:
+            raise ValueError("w_rad_s = [w_lo, w_hi] with w_lo < w_hi for noise")
+        if self.stop_s <= self.start_s:
+            raise ValueError("stop_s after start_s")
+        return self
+
+
+class TorqueDisturbance(Waveform):
+    """An external torque on one joint (joint side, N m, added to what the motor gives)."""
+
+    joint: Union[int, str]  # index or name
+
+
+class ForceProfile(Waveform):
+    """An external force at the tool frame: `force` (N) times w(t) (`amplitude` scales it,
+    default 1), in the world frame or the tool frame (it turns with the tool)."""
+
+    amplitude: float = 1.0
+    force: Vec3
+    frame: Literal["world", "tool"] = "world"
+
+
+class PayloadChange(_Strict):
+    """At `at_s` the payload becomes this one (a pick-up; mass 0: a drop), unknown to the
+    controller and the servos as the initial one is."""
+
+    at_s: NonNeg
+    mass: NonNeg
+    com: Vec3 = [0.0, 0.0, 0.0]  # m, in the tool frame
+
+
 class DriveConfig(_Strict):
     """The emulated ODrive axes (ODrive's axis/controller/motor config). The rest of the
     drive's settings are ODrive 0.6's defaults (`hil.emulator.axis.AxisConfig`); each joint's
@@ -136,6 +191,9 @@ class EmulatorConfig(_Strict):
     gravity: Vec3 = [0.0, 0.0, -9.81]
     payload: Payload = Payload()
     contact: Contact | None = None
+    disturbances: list[TorqueDisturbance] = []  # per-joint torque disturbances (seeded)
+    forces: list[ForceProfile] = []  # tool-frame force profiles
+    payload_changes: list[PayloadChange] = []  # pick-ups and drops, in time order
     pll_bandwidth: Pos = 2000.0  # rad/s: drive-side encoder PLL (ODrive encoder.config.bandwidth)
     heartbeat_period_s: Pos = 0.01  # ODrive heartbeat_rate_ms; encoder estimates go every period_s
     drive: DriveConfig = DriveConfig()
@@ -241,6 +299,15 @@ class Config(_Strict):
         ids = [j.node_id for j in self.joints]
         if len(set(ids)) != n:
             raise ValueError("joints: node_id values must be unique")
+        for i, d in enumerate(self.emulator.disturbances):
+            if d.joint not in names and not (isinstance(d.joint, int) and 0 <= d.joint < n):
+                raise ValueError(f"emulator.disturbances[{i}].joint: a joint index 0..{n - 1} or one of "
+                                 f"{', '.join(names)}, got {d.joint!r}")
+            if isinstance(d.joint, str):
+                d.joint = names.index(d.joint)
+        at = [c.at_s for c in self.emulator.payload_changes]
+        if at != sorted(at):
+            raise ValueError("emulator.payload_changes: expected in time order (at_s)")
         kp_dt = 2.0 * self.emulator.pll_bandwidth * self.period_s / self.emulator.substeps
         if kp_dt > 1.0:  # the discrete PLL (kp = 2 bw) is only stable for kp dt <= 1
             need = int(-(-2.0 * self.emulator.pll_bandwidth * self.period_s // 1))
@@ -303,8 +370,9 @@ def from_dict(data: object, source: str = "config") -> Config:
             msg = "no such key (check spelling; see `hil up --help`)"
         elif err["type"] == "value_error":
             msg = msg.removeprefix("Value error, ")
-            loc, _, rest = msg.partition(": ")
-            msg = rest or msg
+            head, sep, rest = msg.partition(": ")
+            if sep and (not err["loc"] or head.split(".")[0].split("[")[0] == str(err["loc"][0])):
+                loc, msg = head, rest  # a check that names its own key path
         msg = msg.removeprefix("expected ").removeprefix("Input should be ")  # ConfigError says "expected"
         more = f" (+{len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
         raise ConfigError(f"{source}:{loc}", msg + more, err.get("input") if

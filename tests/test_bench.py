@@ -74,6 +74,15 @@ def test_fig15_without_dob_is_ten_times_worse(runs):
         assert without[name]["max"] >= 10 * with_dob[name]["max"], (name, with_dob[name], without[name])
 
 
+def test_joint_space_runs_have_a_task_space_deviation(runs):
+    """fig15 commands joints: the tool's deviation comes from the forward kinematics of q_cmd,
+    and tracks the joints' (the DOB's tool error is a tenth of PD's, as its joints' are)."""
+    with_dob, without = (runs[k][1]["deviation"]["task"] for k in ("fig15", "fig15_nodob"))
+    assert {"pos_rms_m", "pos_max_m", "vel_max_mps"} <= set(with_dob)
+    assert with_dob["cmd_speed_max_mps"] > 0.1 and with_dob["singular_cycles"] == 0
+    assert 0 < with_dob["pos_max_m"] <= 1e-3 and without["pos_max_m"] >= 10 * with_dob["pos_max_m"]
+
+
 def test_fig16_task_space_velocity_deviation(runs):
     task = runs["fig16"][1]["deviation"]["task"]
     assert task["cmd_speed_max_mps"] >= 0.3

@@ -186,8 +186,10 @@ def test_errors(log, tmp_path):
 def test_log_cut_short(log, raw, tmp_path):
     """A recorder killed mid-run leaves no summary: export what reads, then say so."""
     cut = tmp_path / "cut.mcap"
-    data = log.read_bytes()
-    cut.write_bytes(data[: len(data) // 2])
+    with open(log, "rb") as fh:  # cut inside the last chunk: the ones before it are whole, whatever their sizes
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 2
+    cut.write_bytes(log.read_bytes()[: chunks[-1].chunk_start_offset + chunks[-1].chunk_length // 2])
     out = tmp_path / "cut.log"
     with pytest.raises(HilError, match="ends early") as ei:
         export_log(cut, "candump", out)

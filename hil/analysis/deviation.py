@@ -56,29 +56,48 @@ def kinematics(log, tool: str | None = None):
     return Kinematics(model, tool or tool_frame(log) or "tool0")
 
 
-def task_series(view, kin):
-    """The tool over the cycles MonitorTask and every JointState share: (cycles, x, x_dot
-    through Kinematics.state of the measured q, q_dot; x_cmd, x_dot_cmd; MonitorTask's frames
-    index), or None when a message is absent."""
-    task = view.decoded("control", "MonitorTask")
-    js = [view.decoded("control", f"JointState_J{j}") for j in range(len(view.joints))]
-    if task is None or not js or any(x is None for x in js):
-        return None
-    common, (it, *ij) = paired_cycles(task[1].cycle, *[x[1].cycle for x in js])
-    Q = np.stack([x[1]["Q"][i] for x, i in zip(js, ij)], axis=1)
-    Qd = np.stack([x[1]["Qd"][i] for x, i in zip(js, ij)], axis=1)
+def _tool(kin, Q: np.ndarray, Qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tool's position and velocity (J q_dot) at each row of Q, Qd, by forward kinematics."""
     X = np.zeros((len(Q), 3))
     V = np.zeros((len(Q), 3))
     for i in range(len(Q)):
         X[i], J, _ = kin.state(Q[i], Qd[i])
         V[i] = J @ Qd[i]
-    Xc = np.stack([task[1][k][it] for k in ("XCmd", "YCmd", "ZCmd")], axis=1)
-    Vc = np.stack([task[1][k][it] for k in ("XdCmd", "YdCmd", "ZdCmd")], axis=1)
-    return common, X, V, Xc, Vc, task[1]["Singular"][it]
+    return X, V
 
 
-def task_deviation(view, kin) -> dict:
-    _k, X, V, Xc, Vc, singular = task_series(view, kin)
+def task_series(view, kin):
+    """The tool over the cycles the command and every JointState share: (cycles, x, x_dot
+    through Kinematics.state of the measured q, q_dot; x_cmd, x_dot_cmd; singular flags).
+    The command is MonitorTask's x_cmd where the run has it (task space), else the forward
+    kinematics of MonitorJoint's q_cmd, q_dot_cmd (joint space). None when a message is absent."""
+    n = len(view.joints)
+    js = [view.decoded("control", f"JointState_J{j}") for j in range(n)]
+    if not js or any(x is None for x in js):
+        return None
+    task = view.decoded("control", "MonitorTask")
+    if task is not None:
+        common, (it, *ij) = paired_cycles(task[1].cycle, *[x[1].cycle for x in js])
+        Xc = np.stack([task[1][k][it] for k in ("XCmd", "YCmd", "ZCmd")], axis=1)
+        Vc = np.stack([task[1][k][it] for k in ("XdCmd", "YdCmd", "ZdCmd")], axis=1)
+        singular = task[1]["Singular"][it]
+    else:
+        mon = [view.grouped("MonitorJoint", j, "QCmd") for j in range(n)]
+        if any(m is None for m in mon):
+            return None
+        common, idx = paired_cycles(*[m[1].cycle for m in mon], *[x[1].cycle for x in js])
+        im, ij = idx[:n], idx[n:]
+        Xc, Vc = _tool(kin, np.stack([m[1]["QCmd"][i] for m, i in zip(mon, im)], axis=1),
+                       np.stack([m[1]["QdCmd"][i] for m, i in zip(mon, im)], axis=1))
+        singular = np.zeros(len(common))
+    X, V = _tool(kin, np.stack([x[1]["Q"][i] for x, i in zip(js, ij)], axis=1),
+                 np.stack([x[1]["Qd"][i] for x, i in zip(js, ij)], axis=1))
+    return common, X, V, Xc, Vc, singular
+
+
+def task_deviation(series) -> dict:
+    """The tool's deviation figures of a `task_series`."""
+    _k, X, V, Xc, Vc, singular = series
     ep = np.linalg.norm(Xc - X, axis=1)
     ev = np.linalg.norm(Vc - V, axis=1)
     return {"pos_rms_m": float(np.sqrt(np.mean(ep ** 2))), "pos_max_m": float(ep.max()),
@@ -88,10 +107,13 @@ def task_deviation(view, kin) -> dict:
 
 
 def deviation_figures(view, warnings: list[str]) -> dict:
+    """Joint deviation, and the tool's in task space for every run (joint-space runs through
+    the forward kinematics of their command)."""
     deviation: dict = {"joint": joint_deviation(view, warnings)}
-    task = view.decoded("control", "MonitorTask")
-    if task is not None and ROBOT_URDF in view.log.attachments and view.joints:
-        deviation["task"] = task_deviation(view, kinematics(view.log))
-    elif task is not None:
+    if ROBOT_URDF not in view.log.attachments or not view.joints:
         warnings.append(f"no {ROBOT_URDF} attachment: task-space deviation skipped")
+        return deviation
+    series = task_series(view, kinematics(view.log))
+    if series is not None and len(series[0]):
+        deviation["task"] = task_deviation(series)
     return deviation

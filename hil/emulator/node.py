@@ -71,6 +71,12 @@ class EmulatorNode(Node):
         self.status.beat(force=True, **self.core.status())
         if self.serve_after:  # the servos' IDLE at stop still comes, and is answered
             self._serve_idle()
+        # stopped: what is already on the bus (the servos' IDLE at their stop, maybe unread while
+        # lockstep waited for the recorder) and what was latched for the next period act now,
+        # and are answered, as a drive acts on each command it received
+        drain(self.bus["drive"], self._feed_drive)
+        self.core.stop()
+        self._flush()
 
     def _serve_idle(self) -> None:
         core = self.core

@@ -5,7 +5,9 @@ every disturbance of eq. (1): configuration-dependent inertia with a payload the
 controller does not know, rotor inertia through the gear (Pinocchio armature),
 Coriolis/centrifugal and gravity terms, viscous and Coulomb friction, torque-constant
 error and ripple, an optional contact force, torque saturation, and on the sensing side
-encoder quantization with the drive's PLL position/velocity estimate (as ODrive's).
+encoder quantization with the drive's PLL position/velocity estimate (as ODrive's). The
+configured inputs (`hil.emulator.disturbance`): per-joint torque disturbances, tool-frame
+force profiles, payload changes at given times, and encoder noise.
 Semi-implicit (symplectic) Euler keeps the energy of the frictionless arm bounded.
 
 The ODrive axes' CANSimple behaviour lives in `hil.emulator.axis`. A joint whose axis
@@ -21,6 +23,7 @@ import numpy as np
 import pinocchio as pin
 
 from hil.config import Config
+from hil.emulator.disturbance import Disturbances
 
 TWO_PI = 2.0 * math.pi
 
@@ -64,12 +67,13 @@ class Plant:
         m.armature = np.array([j.plant.rotor_inertia * j.gear_ratio ** 2 for j in js])
         m.gravity.linear = np.asarray(cfg.emulator.gravity, dtype=float)
         self.tool = m.getFrameId(cfg.robot.tool_frame)
-        pl = cfg.emulator.payload
-        if pl.mass > 0:
-            frame = m.frames[self.tool]
-            com = frame.placement.act(np.asarray(pl.com, dtype=float))
-            m.inertias[frame.parentJoint] += pin.Inertia.FromSphere(pl.mass, 1e-3).se3Action(
-                pin.SE3(np.eye(3), com))
+        self._carrier = m.frames[self.tool].parentJoint
+        self._bare = m.inertias[self._carrier].copy()  # the tool's link without a payload
+        self._set_payload(cfg.emulator.payload.mass, cfg.emulator.payload.com)
+        self.payload_changes = list(cfg.emulator.payload_changes)
+        self.dist = Disturbances(cfg.emulator, self.n, cfg.seed)
+        self.enc_noise = np.array([j.plant.encoder_noise_counts for j in js])
+        self._noise_rng = np.random.default_rng([cfg.seed, 0xE1C]) if self.enc_noise.any() else None
         self.data = m.createData()
         self.v = np.zeros(self.n)
         self.a = np.zeros(self.n)
@@ -87,6 +91,14 @@ class Plant:
         self.pll_vel = np.zeros(self.n)
         self.tau_cmd_joint = np.zeros(self.n)  # nominal K_tn i_q of the last period
 
+    def _set_payload(self, mass: float, com) -> None:
+        """The payload carried at the tool frame from now on (0 kg: none)."""
+        m = self.model
+        m.inertias[self._carrier] = self._bare.copy()
+        if mass > 0:
+            at = m.frames[self.tool].placement.act(np.asarray(com, dtype=float))
+            m.inertias[self._carrier] += pin.Inertia.FromSphere(mass, 1e-3).se3Action(pin.SE3(np.eye(3), at))
+
     def encoder_rev(self) -> np.ndarray:
         """The quantized motor-side encoder reading, in revolutions."""
         return (np.floor(self.q * self._counts_k + self.enc_offset) - self.enc_offset) / self.cpr
@@ -101,12 +113,22 @@ class Plant:
         return self._gain * tau_m
 
     def _external(self) -> np.ndarray:
+        """Joint torques of the external inputs at this instant: the torque disturbances, and
+        the contact and tool-frame forces through the tool's Jacobian (J^T F)."""
+        t = self.t
+        tau = self.dist.torque(t) if self.dist.any_torque else np.zeros(self.n)
         c = self.cfg.emulator.contact
-        if c is None or not (c.t_on <= self.t < c.t_off):
-            return np.zeros(self.n)
-        J = pin.computeFrameJacobian(self.model, self.data, self.q, self.tool,
-                                     pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3, :]
-        return J.T @ np.asarray(c.force)
+        forces = [(np.asarray(c.force), "world")] if c is not None and c.t_on <= t < c.t_off else []
+        if self.dist.any_force:
+            forces += self.dist.forces(t)
+        if forces:
+            m, d = self.model, self.data
+            J = pin.computeFrameJacobian(m, d, self.q, self.tool, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3, :]
+            pin.updateFramePlacement(m, d, self.tool)
+            R = d.oMf[self.tool].rotation
+            for f, frame in forces:
+                tau += J.T @ (R @ f if frame == "tool" else f)
+        return tau
 
     def step(self, motor_cmd: np.ndarray, enabled: np.ndarray) -> None:
         """Apply the drives' torque setpoints over one period. Joints not enabled are braked.
@@ -121,7 +143,8 @@ class Plant:
         free = np.flatnonzero(enabled)
         braked = len(free) < self.n
         simple_q = m.nq == m.nv  # revolute/prismatic only: q integrates as a vector
-        contact = self.cfg.emulator.contact
+        external = self.cfg.emulator.contact is not None or self.dist.any_torque or self.dist.any_force
+        noise = self._noise_rng
         joints = list(zip(self._torque_base(cmd).tolist(), self.ripple.tolist(), self._ripple_k.tolist(),
                           self.ripple_phase.tolist(), self.visc.tolist(), self.coul.tolist(),
                           (1.0 / self.v_eps).tolist()))
@@ -130,11 +153,14 @@ class Plant:
         pll_pos, pll_vel = self.pll_pos.tolist(), self.pll_vel.tolist()
         q, v = self.q.tolist(), self.v.tolist()
         for _ in range(self.substeps):
+            while self.payload_changes and self.payload_changes[0].at_s <= self.t:
+                change = self.payload_changes.pop(0)
+                self._set_payload(change.mass, change.com)
             # motor torque with ripple, 1 + ripple sin(periods per rev * motor angle + phase)
             # (it follows q, so per substep), less viscous and Coulomb friction
             tau = np.array([base * (1.0 + rip * math.sin(rk * qi + ph)) - (visc * vi + coul * math.tanh(vi * inv))
                             for (base, rip, rk, ph, visc, coul, inv), qi, vi in zip(joints, q, v)])
-            if contact is not None:
+            if external:
                 tau += self._external()
             if not braked:
                 a = pin.aba(m, d, self.q, self.v, tau)
@@ -156,9 +182,10 @@ class Plant:
                 self.q = pin.integrate(m, self.q, self.v * dt)
                 q = self.q.tolist()
             self.t += dt
-            for i, ((ck, off, cpr), qi) in enumerate(zip(enc, q)):  # the drive's PLL on the encoder
+            counts_noise = (noise.normal(0.0, self.enc_noise) if noise is not None else [0.0] * self.n)
+            for i, ((ck, off, cpr), qi, cn) in enumerate(zip(enc, q, counts_noise)):  # the drive's PLL
                 pll_pos[i] += dt * pll_vel[i]
-                err = (math.floor(qi * ck + off) - off) / cpr - pll_pos[i]  # as encoder_rev()
+                err = (math.floor(qi * ck + off + cn) - off) / cpr - pll_pos[i]  # as encoder_rev(), noisy
                 pll_pos[i] += kp * err
                 pll_vel[i] += ki * err
         self.pll_pos, self.pll_vel = np.array(pll_pos), np.array(pll_vel)
