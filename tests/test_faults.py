@@ -60,6 +60,7 @@ def kill_run(out: Path, role: str, joint: int | None = None) -> tuple[int, float
         b.kill()
         raise
     r = b.wait(60)
+    assert r.stdout.strip(), f"no log path on stdout (exit code {r.returncode}): {r.stderr}"
     return r.returncode, exit_s, r.stderr, Path(r.stdout.strip().splitlines()[-1])
 
 

@@ -23,6 +23,9 @@ from hil.errors import HilError
 from hil.runtime.spec import BenchSpec
 
 
+UNKNOWN_EXIT = 255  # the exit code of a node reaped by someone else
+
+
 class NodeProcess:
     """A forked node: the part of `subprocess.Popen` the supervisor uses (pid, stdin, stdout,
     stderr as binary pipes; poll, wait, returncode: negative for a signal)."""
@@ -35,7 +38,8 @@ class NodeProcess:
         if self.returncode is None:
             try:
                 pid, status = os.waitpid(self.pid, os.WNOHANG)
-            except ChildProcessError:
+            except ChildProcessError:  # reaped elsewhere: gone, its status unknown
+                self.returncode = UNKNOWN_EXIT
                 return self.returncode
             if pid:
                 self.returncode = os.waitstatus_to_exitcode(status)

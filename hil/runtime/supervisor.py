@@ -100,10 +100,11 @@ class Supervisor:
     # -------------------------------------------------------------- processes
     def _spawn(self, name: str, role: str, joint: int | None = None) -> Proc:
         # stdin: the recorder's events, the others' "go"
+        t_spawn = time.monotonic()
         p = fork_node(name, role, self.spec, node_env(gated=role != "recorder"), joint=joint,
                       out=self.path if role == "recorder" else None)
         os.set_blocking(p.stdout.fileno(), False)
-        proc = Proc(name, p, role=role, joint=joint)
+        proc = Proc(name, p, role=role, joint=joint, t_spawn=t_spawn)
         self.sel.register(p.stdout, selectors.EVENT_READ, proc)
         try:
             proc.pidfd = os.pidfd_open(p.pid)
