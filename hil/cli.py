@@ -302,21 +302,24 @@ def check(
 
 @app.command()
 def plot(
-    log: Annotated[Path, typer.Argument(help="MCAP log of a bench run")],
+    logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) of bench runs; several are overlaid",
+                                               metavar="LOG")],
     out: Annotated[Path, typer.Option("--out", help="directory for the PNG figures")] = Path("plots"),
 ) -> None:
     """PNG figures of a run: joint tracking (Fig. 15), task path (Fig. 16), DOB estimate,
-    latency histograms and bus load."""
-    from hil.tools.plot import plot_log
+    latency histograms and bus load. Several runs: their joint and tool deviations overlaid,
+    each labelled by the settings in which the runs differ."""
+    from hil.tools.plot import plot_logs
 
     try:
-        paths, skipped = plot_log(log, out)
+        paths, skipped = plot_logs(logs, out)
     except HilError as err:
         _fail(err)
     except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
         from hil.logfile.reader import unreadable
 
-        _fail(unreadable(log, err) if not STATE["debug"] else err)
+        _fail(unreadable(logs[0] if len(logs) == 1 else Path(", ".join(map(str, logs))), err)
+              if not STATE["debug"] else err)
     for p in paths:
         typer.echo(str(p))
     for why in skipped:

@@ -200,3 +200,24 @@ def test_plot_leaves_out_frames_that_fail_their_crc(log):
         assert bad.decoded("control", "JointState_J0")[0].t.shape[0] == len(fr.t) - 1
     finally:
         fr.data[:] = saved
+
+
+def test_several_logs_are_overlaid_and_labelled_by_what_differs(log_path, tmp_path):
+    """Fig. 15's own comparison: the same run with and without the DOB, on one figure."""
+    from hil.tools.plot import plot_logs, run_labels
+
+    nodob = up_log(tmp_path / "nodob", "paper-fig15", "--lockstep", "--bus", "udp", "--duration", "0.5", "--no-dob")
+    written, skipped = plot_logs([log_path, nodob], tmp_path / "plots")
+    assert not skipped, skipped
+    assert sorted(p.name for p in written) == ["compare-joints.png", "compare-task.png"]
+    for p in written:
+        w, h = png_size(p)
+        assert w > 1000 and h > 500
+    assert run_labels([RunData(load(log_path)), RunData(load(nodob))]) == ["dob=true", "dob=false"]
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "plot", str(log_path), str(nodob), "--out",
+                        str(tmp_path / "cli")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.split() == [str(tmp_path / "cli" / n) for n in
+                                                      ("compare-joints.png", "compare-task.png")], r.stderr

@@ -536,3 +536,130 @@ def render(log: Log, out_dir: Path) -> tuple[list[Path], list[str]]:
 def plot_log(log: Path, out_dir: Path) -> tuple[list[Path], list[str]]:
     """`hil plot`: load the MCAP (HilError if it is missing or not a bench log) and render."""
     return render(load(Path(log)), Path(out_dir))
+
+
+# ------------------------------------------------------------------ several runs
+def _flat(d, prefix: str = "") -> dict[str, object]:
+    """A nested config as {"a.b[0].c": value}."""
+    out: dict[str, object] = {}
+    items = d.items() if isinstance(d, dict) else enumerate(d) if isinstance(d, list) else None
+    if items is None:
+        return {prefix: d}
+    for k, v in items:
+        key = f"{prefix}[{k}]" if isinstance(k, int) else (f"{prefix}.{k}" if prefix else str(k))
+        out.update(_flat(v, key))
+    return out
+
+
+def run_labels(runs: list[RunData]) -> list[str]:
+    """Each run's label: the settings in which the runs differ (their attached configs, and
+    hil.run's dob, mode and engine), as key=value; a run's file name where none differ."""
+    import yaml
+
+    def settings(rd: RunData) -> dict[str, object]:
+        try:
+            cfg = _flat(yaml.safe_load(rd.log.attachments.get(CONFIG_YAML, b"{}")) or {})
+        except yaml.YAMLError:
+            cfg = {}
+        cfg.pop("description", None)
+        return {**cfg, **{k: rd.meta[k] for k in ("dob", "mode", "engine") if k in rd.meta}}
+
+    each = [settings(rd) for rd in runs]
+    keys = sorted({k for s in each for k in s if len({repr(x.get(k)) for x in each}) > 1})
+    labels = []
+    for rd, s in zip(runs, each):
+        parts = [f"{k.rsplit('.', 1)[-1] if k.count('.') > 1 else k}={s.get(k)}" for k in keys[:4]]
+        labels.append(", ".join(parts) + (" …" if len(keys) > 4 else "") if parts else rd.log.path.stem)
+    return labels
+
+
+def fig_compare_joints(runs: list[RunData], labels: list[str]):
+    """Each joint's deviation q_cmd - q, every run on one axis (Fig. 15 with and without the DOB)."""
+    what = "joint deviation of several runs"
+    names = runs[0].joints
+    if not names or any(rd.joints != names for rd in runs):
+        raise _Skip(f"{what}: the runs' joints differ")
+    series = []  # per run, per joint: (t, e)
+    for rd in runs:
+        per = []
+        for j in range(len(names)):
+            s = joint_series(rd, j)
+            if s is None or not len(s[0]):
+                raise _Skip(f"{what}: {rd.log.path.name} has no joint command and state to pair")
+            k, qc, q, _qdc, _qd = s
+            per.append((k * rd.period, qc - q))
+        series.append(per)
+    emax = max(float(np.max(np.abs(e))) for per in series for _t, e in per)
+    f, unit = nice_unit(emax, "rad")
+    fig = _new_figure(4.6 * min(len(names), 3), 3.6 * (-(-len(names) // 3)) + 1.0)
+    for j, cell in enumerate(_joint_cells(fig, len(names))):
+        ax = cell.subplots()
+        for (t, e), label in zip((per[j] for per in series), labels):
+            ax.plot(t, e * f, lw=1.0, alpha=0.85, label=f"{label}: max {np.max(np.abs(e)) * f:.3g} {unit}")
+        ax.axhline(0.0, color="0.3", lw=0.6)
+        ax.set_title(names[j], fontsize=10)
+        ax.set_xlabel("time (s)", fontsize=9)
+        ax.set_ylabel(f"$q^{{cmd}}-q$ ({unit})", fontsize=9)
+        ax.legend(fontsize=7, loc="upper right")
+        _headroom(ax)
+        _style(ax)
+    fig.suptitle("Joint deviation, runs overlaid\n" + " · ".join(rd.log.path.name for rd in runs), fontsize=11)
+    return fig
+
+
+def fig_compare_task(runs: list[RunData], labels: list[str]):
+    """The tool's position deviation |x_cmd - x| of every run, by forward kinematics of each
+    log's own URDF (joint-space runs: of their q_cmd)."""
+    from hil.analysis.deviation import kinematics
+
+    what = "task-space deviation of several runs"
+    fig = _new_figure(8.0, 4.2)
+    ax = fig.subplots()
+    curves = []
+    for rd in runs:
+        if ROBOT_URDF not in rd.log.attachments:
+            raise _Skip(f"{what}: {rd.log.path.name} has no {ROBOT_URDF} attachment")
+        s = task_series(rd, kinematics(rd.log))
+        if s is None or not len(s[0]):
+            raise _Skip(f"{what}: {rd.log.path.name} has no command and joint states to pair")
+        k, X, _V, Xc, _Vc, _sing = s
+        curves.append((k * rd.period, np.linalg.norm(Xc - X, axis=1)))
+    f, unit = nice_unit(max(float(ep.max()) for _t, ep in curves), "m")
+    for (t, ep), label in zip(curves, labels):
+        ax.plot(t, ep * f, lw=1.0, alpha=0.85, label=f"{label}: max {ep.max() * f:.3g} {unit}")
+    ax.set_xlabel("time (s)", fontsize=9)
+    ax.set_ylabel(rf"$|x^{{cmd}}-x|$ ({unit})", fontsize=9)
+    ax.legend(fontsize=8, loc="upper right")
+    _headroom(ax)
+    _style(ax)
+    fig.suptitle("Tool position deviation, runs overlaid\n" + " · ".join(rd.log.path.name for rd in runs),
+                 fontsize=11)
+    return fig
+
+
+def plot_logs(logs: list[Path], out_dir: Path) -> tuple[list[Path], list[str]]:
+    """`hil plot A.mcap B.mcap ...`: one log's figures, or, for several, the figures that
+    overlay them (compare-joints.png, compare-task.png), each run labelled by its settings."""
+    if len(logs) == 1:
+        return plot_log(logs[0], out_dir)
+    runs = [RunData.from_log(load(Path(p))) for p in logs]
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HilError(f"{out_dir}: cannot create the output directory ({exc.strerror})") from None
+    labels = run_labels(runs)
+    written, skipped = [], []
+    for key, make in (("joints", fig_compare_joints), ("task", fig_compare_task)):
+        try:
+            fig = make(runs, labels)
+        except _Skip as why:
+            skipped.append(str(why))
+            continue
+        path = out_dir / f"compare-{key}.png"
+        try:
+            fig.savefig(path, dpi=DPI)
+        except OSError as exc:
+            raise HilError(f"{path}: cannot write ({exc.strerror})") from None
+        written.append(path)
+    return written, skipped
