@@ -66,8 +66,10 @@ def test_all_figures_of_a_joint_space_run(log_path, tmp_path):
         assert p.parent == tmp_path / "plots" and p.stat().st_size > 20_000
         w, h = png_size(p)
         assert 800 <= w <= 4000 and 400 <= h <= 3000, (p.name, w, h)
-    # the only skip: no task-space path in a joint-space run, said in one line
-    assert len(skipped) == 1 and "MonitorTask" in skipped[0] and "\n" not in skipped[0]
+    # the only skips, each said in one line: no task-space path in a joint-space run, and no
+    # sensitivity without a sine or multisine disturbance
+    assert len(skipped) == 2 and "MonitorTask" in skipped[0] and "multisine" in skipped[1]
+    assert not any("\n" in s for s in skipped)
 
 
 # ------------------------------------------------------------------ degraded logs
@@ -77,7 +79,7 @@ def test_missing_control_dbc_keeps_the_bus_load(log_path, tmp_path):
     paths, skipped = plot_log(cut, tmp_path / "plots")
     assert [p.name.rsplit("-", 1)[1] for p in paths] == ["busload.png"]
     assert png_size(paths[0])[0] > 800
-    assert len(skipped) == 4 and all("control.dbc" in s for s in skipped)
+    assert len(skipped) == 5 and all("control.dbc" in s for s in skipped)
 
 
 def test_no_simtruth_skips_only_the_dob_figure(log, tmp_path):

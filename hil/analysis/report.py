@@ -11,6 +11,7 @@ from hil.analysis.deviation import deviation_figures
 from hil.analysis.dob import dob_figures
 from hil.analysis.faults import fault_figures
 from hil.analysis.integrity import integrity
+from hil.analysis.sensitivity import sensitivity_figures, sensitivity_fit
 from hil.analysis.servo import servo_figures
 from hil.analysis.timing import cycle_time_check, timing_figures
 from hil.analysis.view import LogView
@@ -51,6 +52,10 @@ def report(log: Log) -> dict:
         "events": [{k: v for k, v in e.items() if k != "t"} for e in log.events],
         "warnings": warnings,
     }
+    sens = sensitivity_figures(view)
+    if sens is not None:  # a run with sine or multisine excitation
+        out["sensitivity"] = sens
+        out["sensitivity_fit"] = sensitivity_fit(sens)
     faults = fault_figures(view)
     if faults is not None:  # a run stopped on a fault
         out["faults"] = faults

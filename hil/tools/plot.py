@@ -1,6 +1,6 @@
 """PNG figures of a run from its MCAP alone (`hil plot LOG --out DIR`).
 
-Five figures, each skipped with a reason when the log cannot support it:
+Six figures, each skipped with a reason when the log cannot support it:
 
 1. joint tracking: q against q_cmd per joint, with q_cmd - q beneath (the paper's Fig. 15);
 2. task space: the x-y path, command against forward kinematics of the measured q, with
@@ -8,7 +8,10 @@ Five figures, each skipped with a reason when the log cannot support it:
 3. disturbance observer: tau_dis_hat against the emulator's true tau_dis (sim only);
 4. latency histograms: sample -> JointState per servo, last JointState -> last AccRef for
    the controller, and the loop latency sample -> last AccRef of the cycle;
-5. bus load per bus in 10 ms windows, stacked by message family, with the 100 % line.
+5. bus load per bus in 10 ms windows, stacked by message family, with the 100 % line;
+6. disturbance sensitivity (runs with sine or multisine disturbances): Fig. 8's |G| and
+   |1 - G|, and the measured gain from tau_dis to q_cmd - q on the sampled loop's theory
+   and on eq. (17).
 
 The figures read the log through `hil.analysis.LogView`, as `hil inspect` does, and take their
 series from the same steps (`joint_series`, `task_series`, `dob_series`, `CycleTimes`, the
@@ -505,9 +508,67 @@ def fig_busload(rd: RunData):
     return fig
 
 
+# ------------------------------------------------------------------ 6. sensitivity (eq. 17)
+def fig_sensitivity(rd: RunData):
+    """Fig. 8's |G| and |1 - G| for each joint's g, and per joint the measured disturbance
+    sensitivity (q_cmd - q) / tau_dis at the excited lines on the sampled loop's theory and on
+    eq. (17) as printed (`hil.analysis.sensitivity`)."""
+    import yaml
+
+    from hil.analysis.sensitivity import discrete_response, eq17_response, sensitivity_figures
+
+    what = "sensitivity Bode plot (eq. 17, Fig. 8)"
+    rd.need_db("control", what)
+    sens = sensitivity_figures(rd)
+    if not sens:
+        raise _Skip(f"{what}: no sine or multisine disturbance with ground truth in this run")
+    cfg = yaml.safe_load(rd.log.attachments[CONFIG_YAML]) or {}
+    ctl, emu = cfg.get("control") or {}, cfg.get("emulator") or {}
+    K1, K2 = float(ctl.get("K1", 90.0)), float(ctl.get("K2", 2000.0))
+    dob = rd.meta.get("dob", "true") == "true"
+    w = np.logspace(0, np.log10(0.9 * np.pi / rd.period), 300)
+    names = list(sens)
+    fig = _new_figure(4.6 * max(len(names), 2), 8.4)
+    top, bottom = fig.subfigures(2, 1, height_ratios=[1, 1.3])
+    ax = top.subplots()
+    gs: dict[float, list[str]] = {}  # each distinct g once, with the joints that have it
+    for j, name in enumerate(rd.joints):
+        gs.setdefault(float((cfg.get("joints") or [{}] * len(rd.joints))[j].get("g", 700.0)), []).append(name)
+    for g, who in gs.items():
+        G = g / (1j * w + g)
+        ax.semilogx(w, 20 * np.log10(abs(G)), lw=1.2, label=f"|G|, g = {g:g} rad/s ({', '.join(who)})")
+        ax.semilogx(w, 20 * np.log10(abs(1 - G)), lw=1.2, ls="--", label=f"|1 - G|, g = {g:g} rad/s")
+    ax.set_xlabel("w (rad/s)", fontsize=9)
+    ax.set_ylabel("gain (dB)", fontsize=9)
+    ax.set_title("complementary sensitivity G(s) = g / (s + g) and sensitivity 1 - G (Fig. 8)", fontsize=10)
+    ax.legend(fontsize=7, ncol=2, loc="lower left")
+    _style(ax)
+    for cell, name in zip(bottom.subfigures(1, len(names), squeeze=False)[0], names):
+        j = rd.joints.index(name)
+        jc = (cfg.get("joints") or [{}] * len(rd.joints))[j]
+        J_n, g = float(jc.get("J_n", 1.0)), float(jc.get("g", 700.0))
+        disc = [discrete_response(x, J_n, g, K1, K2, rd.period, int(emu.get("substeps", 4)),
+                                  float(emu.get("pll_bandwidth", 2000.0)), dob) for x in w]
+        a = cell.subplots()
+        a.semilogx(w, 20 * np.log10(np.abs(disc)), color="tab:blue", lw=1.3, label="sampled loop (theory)")
+        a.semilogx(w, 20 * np.log10(np.abs(eq17_response(w, J_n, g, K1, K2, dob))), color="0.4", lw=1.0, ls="--",
+                   label="eq. (17) as printed")
+        rows = sens[name]
+        err = max(abs(r["error_db"]) for r in rows)
+        a.semilogx([r["w_rad_s"] for r in rows], [r["measured_db"] for r in rows], "o", color="tab:red", ms=4,
+                   label=f"measured (max |error| {err:.2f} dB)")
+        a.set_title(name, fontsize=10)
+        a.set_xlabel("w (rad/s)", fontsize=9)
+        a.set_ylabel("|(q_cmd - q) / tau_dis| (dB rad/N m)", fontsize=8)
+        a.legend(fontsize=7, loc="lower right")
+        _style(a)
+    _finish(fig, rd, "Disturbance sensitivity: measured against theory")
+    return fig
+
+
 # ------------------------------------------------------------------ entry point
 FIGURES = (("joints", fig_joints), ("task", fig_task), ("dob", fig_dob), ("latency", fig_latency),
-           ("busload", fig_busload))
+           ("busload", fig_busload), ("sensitivity", fig_sensitivity))
 
 
 def render(log: Log, out_dir: Path) -> tuple[list[Path], list[str]]:
