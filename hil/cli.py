@@ -182,7 +182,7 @@ def up(
             got = ", ".join(f"{k} {v}" for k, v in ev.items() if k not in ("event", "node"))
             typer.echo(f"hil: --rt {ev['node']}: {got}", err=True)
     rate = res.cycles / res.wall_s if res.wall_s else 0.0
-    frames = res.stats.get("frames", {})
+    frames = ", ".join(f"{bus} {n}" for bus, n in res.stats.get("frames", {}).items()) or "none recorded"
     typer.echo(f"hil: {res.reason}: {res.cycles}/{res.expected_cycles} cycles in {res.wall_s:.1f} s "
                f"({rate:.0f} cycles/s incl. start-up); frames {frames}", err=True)
     if not res.path.exists():

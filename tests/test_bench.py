@@ -58,6 +58,8 @@ def test_mcap_layout(runs):
     events = [e["event"] for e in rep["events"]]
     assert events[0] == "start" and "bench_complete" in events and events[-1] == "stop"
     assert rep["cycles"] == 3000 and rep["frames"]["lost"] == 0 and rep["frames"]["corrupt"] == 0
+    run = rep["run"]  # typed: numbers as numbers, booleans as booleans
+    assert run["cycles"] == 3000 and run["dob"] is True and run["seed"] == 0 and run["period_s"] == 0.001
 
 
 def test_fig15_dob_settles(runs):

@@ -25,6 +25,16 @@ def test_fault_scenario_passes_its_limits(tmp_path, scenario):
     r = run_hil("up", scenario, "--lockstep", "--bus", "udp", "--check", "--out", str(tmp_path), timeout=300)
     assert r.returncode == 0, r.stderr
     assert "0 failed" in r.stderr and "Traceback" not in r.stderr
+    if scenario == "fault-kill":  # at_s is on the run's clock: the kill lands at its cycle, mid-move
+        import json
+
+        from mcap.reader import make_reader
+
+        with open(r.stdout.strip().splitlines()[-1], "rb") as fh:
+            events = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=["/hil/events"])]
+        (kill,) = [e for e in events if e["event"] == "fault_injected"]
+        at = round(config.load(scenario)[0].faults[0].at_s / 1e-3)
+        assert at <= kill["cycle"] < at + 300, kill
 
 
 @pytest.mark.parametrize("scenario", [n for n in FAULTS if all(f.kind != "kill" for f in config.load(n)[0].faults)])

@@ -38,7 +38,7 @@ def report(log: Log) -> dict:
         "cycles": view.clock.cycles,
         "duration_s": view.clock.duration,
         "wall_s": view.clock.wall,
-        "run": {k: (json.loads(v) if k in RUN_JSON_KEYS else v) for k, v in log.meta.items()},
+        "run": {k: (_json_or_text(v) if k in RUN_JSON_KEYS else v) for k, v in log.meta.items()},
         "buses": buses,
         "timing": {**timing, "cycle_time_violations": ct_total},
         "frames": {**totals, "malformed": sum(sum(b["malformed"].values()) for b in buses.values()),
@@ -79,3 +79,11 @@ def read_warnings(view: LogView) -> list[str]:
         if bus in view.why_no_db:
             warnings.append(f"{view.why_no_db[bus]}: {bus} frames are counted but not decoded")
     return warnings
+
+
+def _json_or_text(v: str):
+    """A hil.run value parsed as the JSON it is written as; as text where it is not (older logs)."""
+    try:
+        return json.loads(v)
+    except ValueError:
+        return v

@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 
-def render_text(r: dict) -> str:
+def render_text(r: dict, width: int | None = None) -> str:
+    """The report as tables, `width` columns wide (default: the terminal's, or $COLUMNS, else 100)."""
+    import shutil
     from io import StringIO
 
     from rich.console import Console
     from rich.table import Table
 
     buf = StringIO()
-    con = Console(file=buf, width=110, force_terminal=False)
+    con = Console(file=buf, width=width or shutil.get_terminal_size((100, 24)).columns, force_terminal=False)
     run = r["run"]
+    dob = str(run.get("dob")).lower()
     con.print(f"[bold]{r['log']}[/bold]")
-    con.print(f"scenario {run.get('scenario')}  mode {run.get('mode')}  dob {run.get('dob')}  seed {run.get('seed')}  "
+    con.print(f"scenario {run.get('scenario')}  mode {run.get('mode')}  dob {dob}  seed {run.get('seed')}  "
               f"cycles {r['cycles']}  duration {r['duration_s']:.3f} s (wall {r['wall_s']:.2f} s)")
     t = Table(title="timing (ms)")
     for c in ("figure", "p50/mean", "p99", "max"):
@@ -44,12 +47,13 @@ def render_text(r: dict) -> str:
     con.print(f"frames: lost {f['lost']}  duplicated {f['duplicated']}  out of order {f['out_of_order']}  "
               f"corrupt {f['corrupt']}  malformed {f.get('malformed', 0)}  "
               f"unknown id {f.get('unknown_id', 0)}")
-    d = Table(title="joint deviation q_cmd - q (rad)")
-    for c in ("joint", "rms", "max", "final"):
-        d.add_column(c)
-    for name, s in r["deviation"]["joint"].items():
-        d.add_row(name, f"{s['rms']:.3e}", f"{s['max']:.3e}", f"{s['final']:.3e}")
-    con.print(d)
+    if r["deviation"]["joint"]:  # a task-space run has no joint command to deviate from
+        d = Table(title="joint deviation q_cmd - q (rad)")
+        for c in ("joint", "rms", "max", "final"):
+            d.add_column(c)
+        for name, s in r["deviation"]["joint"].items():
+            d.add_row(name, f"{s['rms']:.3e}", f"{s['max']:.3e}", f"{s['final']:.3e}")
+        con.print(d)
     if "task" in r["deviation"]:
         tk = r["deviation"]["task"]
         con.print(f"task: pos rms {tk['pos_rms_m']:.3e} m  max {tk['pos_max_m']:.3e} m  "

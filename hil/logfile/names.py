@@ -15,7 +15,8 @@ EVENTS_TOPIC = "/hil/events"
 # metadata records
 RUN_METADATA = "hil.run"  # versions, backends, mode, period, seed, config hash, cycles, ...
 STATS_METADATA = "hil.stats"  # written at the stop: per bus frame, corrupt and drop counts
-RUN_JSON_KEYS = ("versions", "buses", "limits", "joints")  # hil.run values that are JSON text
+# hil.run values that are JSON text (numbers and booleans among them: typed in `hil inspect --json`)
+RUN_JSON_KEYS = ("versions", "buses", "limits", "joints", "cycles", "seed", "dob", "period_s")
 
 # attachments
 CONTROL_DBC = "control.dbc"

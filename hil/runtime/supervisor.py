@@ -324,15 +324,13 @@ class Supervisor:
             workers = self._role("servo") + self._role("controller")
             emu = next(iter(self._role("emulator")), None)
             rate_t, rate_c = time.monotonic(), 0
-            t_run = time.monotonic()
             kills = [f for f in cfg.faults if f.kind == "kill"]
             while True:
                 self._pump(0.01 if kills else 0.05)
                 done = emu.cycle if emu is not None and not self.spec.lockstep else min(p.cycle for p in workers)
-                for f in [f for f in kills if (time.monotonic() - t_run >= f.at_s if f.at_s is not None
-                                               else done >= f.at_cycle)]:
+                for f in [f for f in kills if done >= f.start_cycle(cfg.period_s)]:  # the run's clock
                     kills.remove(f)
-                    self._kill(f.node)
+                    self._kill(f.node, done)
                 why = self._check(done)
                 if why:
                     self.reason = why
@@ -380,12 +378,14 @@ class Supervisor:
                          expected_stop=self.fault_proc is not None and self.fault_proc.name in
                          stopping_nodes(self.spec.cfg, self.spec.lockstep))
 
-    def _kill(self, node: str) -> None:
-        """A `kill` fault: SIGKILL to the node, as a crash would end it."""
+    def _kill(self, node: str, cycle: int) -> None:
+        """A `kill` fault: SIGKILL to the node, as a crash would end it, once the bench's cycle
+        (as the nodes last reported it) has reached the fault's."""
         p = next((p for p in self.procs if p.name == node), None)
         if p is None:
             raise HilError(f"faults: kill: no node {node!r} in this bench")
-        self._forward({"event": "fault_injected", "node": "supervisor", "kind": "kill", "target": node})
+        self._forward({"event": "fault_injected", "node": "supervisor", "kind": "kill", "target": node,
+                       "cycle": cycle})
         self._signal(p, signal.SIGKILL)
 
     def _stop_nodes(self) -> None:
