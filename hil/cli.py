@@ -199,25 +199,41 @@ def up(
 
 
 def _check_log(log: Path, limits: Path | None, junit: Path | None, to_stderr: bool = False) -> int:
+    return _check_logs([log], limits, junit, to_stderr)
+
+
+def _check_logs(logs: list[Path], limits: Path | None, junit: Path | None, to_stderr: bool = False) -> int:
+    """`hil check` of each log: its PASS/FAIL lines (headed by the log's name when there are
+    several), one JUnit suite per log; 1 when any fails."""
     from hil.analysis import inspect_log
     from hil.logfile.reader import unreadable
     from hil.tools.check import check_report, integrity_results, limits_for, write_junit
 
-    try:
-        report = inspect_log(log)
-        # a damaged, cut-short or incomplete log fails whatever its limits say
-        results = check_report(report, limits_for(report, limits)) + integrity_results(report)
-        if junit is not None:
-            write_junit(results, junit, suite=f"hil check {log.name}")
-    except (HilError, OSError) as err:
-        _fail(err)
-    except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
-        _fail(unreadable(log, err) if not STATE["debug"] else err)
-    for r in results:
-        typer.echo(("PASS " if r.ok else "FAIL ") + r.describe(), err=to_stderr)
-    failed = [r for r in results if not r.ok]
-    typer.echo(f"hil check: {len(results) - len(failed)} passed, {len(failed)} failed", err=True)
-    return 1 if failed else 0
+    suites, failed_any = [], False
+    for log in logs:
+        try:
+            report = inspect_log(log)
+            # a damaged, cut-short or incomplete log fails whatever its limits say
+            results = check_report(report, limits_for(report, limits)) + integrity_results(report)
+        except (HilError, OSError) as err:
+            _fail(err)
+        except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
+            _fail(unreadable(log, err) if not STATE["debug"] else err)
+        if len(logs) > 1:
+            typer.echo(f"{log}:", err=to_stderr)
+        for r in results:
+            typer.echo(("PASS " if r.ok else "FAIL ") + r.describe(), err=to_stderr)
+        failed = [r for r in results if not r.ok]
+        failed_any |= bool(failed)
+        typer.echo(f"hil check: {len(results) - len(failed)} passed, {len(failed)} failed"
+                   + (f" ({log.name})" if len(logs) > 1 else ""), err=True)
+        suites.append((f"hil check {log.name}", results))
+    if junit is not None:
+        try:
+            write_junit(suites[0][1], junit, suites[0][0], more=suites[1:])
+        except HilError as err:
+            _fail(err)
+    return 1 if failed_any else 0
 
 
 @app.command()
@@ -262,48 +278,67 @@ def node(
     raise typer.Exit(code)
 
 
-@app.command()
-def inspect(
-    log: Annotated[Path, typer.Argument(help="MCAP log of a bench run")],
-    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output (a contract)")] = False,
-) -> None:
-    """Timing, integrity, bus load and deviation figures of one run, from the MCAP alone."""
-    from hil.analysis import inspect_log, render_text
+LogsArg = Annotated[Optional[list[Path]], typer.Argument(
+    help="MCAP log(s), or a directory of them; none: the newest in logs/", metavar="[LOG]", show_default=False)]
+
+
+def _logs(logs: list[Path] | None) -> list[Path]:
+    from hil.logfile.reader import resolve_logs
 
     try:
-        if sys.stderr.isatty() and log.is_file() and log.stat().st_size > 50 * 2**20:
-            from rich.console import Console
-            from rich.progress import Progress
-
-            with Progress(transient=True, console=Console(stderr=True)) as bar:  # stdout: the report
-                task = bar.add_task(f"reading {log.name}", total=log.stat().st_size)
-                report = inspect_log(log, lambda done, total: bar.update(task, completed=done))
-        else:
-            report = inspect_log(log)
+        return resolve_logs(logs)
     except HilError as err:
         _fail(err)
-    except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
-        from hil.logfile.reader import unreadable
 
-        _fail(unreadable(log, err) if not STATE["debug"] else err)
-    typer.echo(json.dumps(report, indent=2) if as_json else render_text(report))
+
+@app.command()
+def inspect(
+    logs: LogsArg = None,
+    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output (a contract; several "
+                                          "logs: a list)")] = False,
+) -> None:
+    """Timing, integrity, bus load and deviation figures of a run, from the MCAP alone."""
+    from hil.analysis import inspect_log, render_text
+
+    reports = []
+    for log in _logs(logs):
+        try:
+            if sys.stderr.isatty() and log.is_file() and log.stat().st_size > 50 * 2**20:
+                from rich.console import Console
+                from rich.progress import Progress
+
+                with Progress(transient=True, console=Console(stderr=True)) as bar:  # stdout: the report
+                    task = bar.add_task(f"reading {log.name}", total=log.stat().st_size)
+                    reports.append(inspect_log(log, lambda done, total: bar.update(task, completed=done)))
+            else:
+                reports.append(inspect_log(log))
+        except HilError as err:
+            _fail(err)
+        except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug
+            from hil.logfile.reader import unreadable
+
+            _fail(unreadable(log, err) if not STATE["debug"] else err)
+    if as_json:
+        typer.echo(json.dumps(reports[0] if len(reports) == 1 else reports, indent=2))
+    else:
+        typer.echo("\n".join(render_text(r) for r in reports))
 
 
 @app.command()
 def check(
-    log: Annotated[Path, typer.Argument(help="MCAP log of a bench run")],
+    logs: LogsArg = None,
     limits: Annotated[Optional[Path], typer.Option("--limits", help="YAML limits file (default: the "
                                                    "scenario's limits recorded in the log)")] = None,
-    junit: Annotated[Optional[Path], typer.Option("--junit", help="write JUnit XML here")] = None,
+    junit: Annotated[Optional[Path], typer.Option("--junit", help="write JUnit XML here (one suite a log)")] = None,
 ) -> None:
-    """Apply limits (a --json key path, wildcards allowed, an operator, a threshold) to a log."""
-    raise typer.Exit(_check_log(log, limits, junit))
+    """Apply limits (a --json key path, wildcards allowed, an operator, a threshold) to a log, or
+    to each of several; exit 1 when any fails."""
+    raise typer.Exit(_check_logs(_logs(logs), limits, junit))
 
 
 @app.command()
 def plot(
-    logs: Annotated[list[Path], typer.Argument(help="MCAP log(s) of bench runs; several are overlaid",
-                                               metavar="LOG")],
+    logs: LogsArg = None,
     out: Annotated[Path, typer.Option("--out", help="directory for the PNG figures")] = Path("plots"),
 ) -> None:
     """PNG figures of a run: joint tracking (Fig. 15), task path (Fig. 16), DOB estimate,
@@ -311,6 +346,7 @@ def plot(
     each labelled by the settings in which the runs differ."""
     from hil.tools.plot import plot_logs
 
+    logs = _logs(logs)
     try:
         paths, skipped = plot_logs(logs, out)
     except HilError as err:
@@ -328,14 +364,19 @@ def plot(
 
 @app.command()
 def export(
-    log: Annotated[Path, typer.Argument(help="MCAP log of a bench run")],
+    logs: LogsArg = None,
     fmt: Annotated[str, typer.Option("--format", help="candump | asc | blf | csv")] = "candump",
     out: Annotated[Path, typer.Option("--out", help="output file")] = Path("export.log"),
     bus: Annotated[str, typer.Option("--bus", help="control | drive | all")] = "all",
 ) -> None:
-    """Write the log's raw frames with python-can's writers, for can-utils, CANoe and SavvyCAN."""
+    """Write a log's raw frames with python-can's writers, for can-utils, CANoe and SavvyCAN."""
     from hil.tools.export import export_log
 
+    found = _logs(logs)
+    if len(found) > 1:
+        _fail(HilError(f"export writes one log, got {len(found)} ({', '.join(p.name for p in found[:3])}"
+                       f"{' ...' if len(found) > 3 else ''}): name one"))
+    log = found[0]
     try:
         n = export_log(log, fmt, out, bus)
     except HilError as err:

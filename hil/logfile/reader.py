@@ -30,6 +30,30 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 Progress = Callable[[int, int], None]
 
 
+DEFAULT_LOG_DIR = Path("logs")  # where `hil up` writes, and where commands look with no log named
+
+
+def resolve_logs(args: list[Path] | None, default_dir: Path = DEFAULT_LOG_DIR) -> list[Path]:
+    """The logs a command was given, as users give them: files (a shell glob's matches), a
+    directory (every .mcap in it, oldest first), or nothing (the newest .mcap in `default_dir`).
+    HilError, in one line, when that finds none."""
+    if not args:
+        found = sorted(Path(default_dir).glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+        if not found:
+            raise HilError(f"no log named and none in {default_dir}/: run `hil up` first, or name a log")
+        return [found[-1]]
+    out: list[Path] = []
+    for a in map(Path, args):
+        if a.is_dir():
+            logs = sorted(a.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+            if not logs:
+                raise HilError(f"{a}: a directory with no .mcap log in it")
+            out += logs
+        else:
+            out.append(a)
+    return out
+
+
 def check_file(path: Path) -> int:
     """The size of `path` when it can be a bench log; else a HilError in one line."""
     path = Path(path)

@@ -224,23 +224,28 @@ def _testcase_name(r: CheckResult) -> str:
     return f"{r.key} {r.op} {_num(r.threshold)}"
 
 
-def write_junit(results: list[CheckResult], path: Path, suite: str) -> None:
+def write_junit(results: list[CheckResult], path: Path, suite: str,
+                more: list[tuple[str, list[CheckResult]]] = ()) -> None:
     """JUnit XML as GitLab and Jenkins read it: one <testsuite> (the root) with one <testcase>
     per result, classname "hil.check", a <failure> for each failed one, and the one-line
-    description in <system-out>."""
+    description in <system-out>. With `more` suites (several logs), a <testsuites> root."""
     path = Path(path)
-    failures = sum(not r.ok for r in results)
-    ts = ET.Element("testsuite", {"name": suite, "tests": str(len(results)), "failures": str(failures),
-                                  "errors": "0", "skipped": "0", "time": "0"})
-    for r in results:
-        tc = ET.SubElement(ts, "testcase", {"classname": "hil.check", "name": _testcase_name(r), "time": "0"})
-        if not r.ok:
-            kind = ("missing-key" if r.message.startswith("no such key") else
-                    "not-a-number" if r.value is None else "limit")
-            f = ET.SubElement(tc, "failure", {"message": r.describe(), "type": kind})
-            f.text = r.describe()
-        ET.SubElement(tc, "system-out").text = r.describe()
-    tree = ET.ElementTree(ts)
+    suites = [(suite, results), *more]
+    root = ET.Element("testsuites") if more else None
+    for name, rs in suites:
+        failures = sum(not r.ok for r in rs)
+        attrs = {"name": name, "tests": str(len(rs)), "failures": str(failures), "errors": "0", "skipped": "0",
+                 "time": "0"}
+        ts = ET.SubElement(root, "testsuite", attrs) if root is not None else ET.Element("testsuite", attrs)
+        for r in rs:
+            tc = ET.SubElement(ts, "testcase", {"classname": "hil.check", "name": _testcase_name(r), "time": "0"})
+            if not r.ok:
+                kind = ("missing-key" if r.message.startswith("no such key") else
+                        "not-a-number" if r.value is None else "limit")
+                f = ET.SubElement(tc, "failure", {"message": r.describe(), "type": kind})
+                f.text = r.describe()
+            ET.SubElement(tc, "system-out").text = r.describe()
+    tree = ET.ElementTree(root if root is not None else ts)
     ET.indent(tree)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
