@@ -391,10 +391,22 @@ def export(
 @app.command()
 def scenarios(
     as_json: Annotated[bool, typer.Option("--json", help="name, description, joints and duration of each")] = False,
+    show: Annotated[Optional[str], typer.Option("--show", help="print this scenario's (or YAML file's) "
+                                                "resolved config: every key, defaults included")] = None,
 ) -> None:
-    """Every shipped scenario, with its description: what `hil up NAME` runs."""
+    """Every shipped scenario, with its description: what `hil up NAME` runs. The files are in
+    the package's hil/scenarios/ directory; `--show NAME` prints one resolved."""
     from hil import config
 
+    if show is not None:
+        import yaml
+
+        try:
+            cfg, _ = config.load(show)
+        except HilError as err:
+            _fail(err)
+        typer.echo(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), nl=False)
+        return
     try:
         rows = []
         for name in config.scenario_names():
@@ -409,6 +421,27 @@ def scenarios(
     width = max(len(r["name"]) for r in rows)
     for r in rows:
         typer.echo(f"{r['name']:<{width}}  {r['joints']:>2} joints  {r['duration_s']:g} s  {r['description']}")
+    from importlib import resources
+
+    typer.echo(f"(the YAML files: {resources.files('hil') / 'scenarios'}; `hil scenarios --show NAME` resolves "
+               "one, `hil up FILE.yaml` runs your own, `extends: NAME` builds on one)", err=True)
+
+
+@app.command(name="config")
+def config_of_log(log: LogsArg = None) -> None:
+    """The resolved config a log was run with (its config.yaml attachment), as YAML."""
+    from hil.logfile import CONFIG_YAML, load
+
+    found = _logs(log)
+    if len(found) > 1:
+        _fail(HilError(f"config shows one log's, got {len(found)}: name one"))
+    try:
+        att = load(found[0]).attachments.get(CONFIG_YAML)
+    except HilError as err:
+        _fail(err)
+    if att is None:
+        _fail(HilError(f"{found[0]}: no {CONFIG_YAML} attachment"))
+    typer.echo(att.decode(), nl=False)
 
 
 @app.command()

@@ -345,6 +345,28 @@ def scenario_names() -> list[str]:
     return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".yaml"))
 
 
+def _close_keys(loc: tuple) -> list[str]:
+    """The keys the model at `loc`'s parent has that look like its last part (a typo's fix)."""
+    import difflib
+    import typing
+
+    model: type[BaseModel] = Config
+    for part in loc[:-1]:
+        if isinstance(part, int) or part not in model.model_fields:
+            continue
+        todo, found = [model.model_fields[part].annotation], None
+        while todo and found is None:  # the first model inside list[...], X | None, Union[...]
+            t = todo.pop(0)
+            if isinstance(t, type) and issubclass(t, BaseModel):
+                found = t
+            else:
+                todo += [a for a in typing.get_args(t) if a is not type(None)]
+        if found is None:
+            return []
+        model = found
+    return difflib.get_close_matches(str(loc[-1]), list(model.model_fields), n=2, cutoff=0.5)
+
+
 def _format_loc(loc: tuple) -> str:
     out = ""
     for part in loc:
@@ -367,7 +389,9 @@ def from_dict(data: object, source: str = "config") -> Config:
         loc = _format_loc(err["loc"])
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
-            msg = "no such key (check spelling; see `hil up --help`)"
+            near = _close_keys(err["loc"])
+            msg = ("a known key" + (f" (did you mean {' or '.join(repr(k) for k in near)}?)" if near else "")
+                   + "; every key is in docs/architecture.md (Config), `hil scenarios --show NAME` shows them")
         elif err["type"] == "value_error":
             msg = msg.removeprefix("Value error, ")
             head, sep, rest = msg.partition(": ")

@@ -88,3 +88,31 @@ def test_hil_scenarios_lists_every_shipped_scenario_with_its_description():
     rows = json.loads(r.stdout)
     assert [x["name"] for x in rows] == config.scenario_names()
     assert all(x["description"] for x in rows)
+
+
+@pytest.mark.parametrize("patch,path,near", [
+    (lambda d: d.update(emulatr={}), "emulatr", "'emulator'"),
+    (lambda d: d.update(control={"K3": 1}), "control.K3", "'K2' or 'K1'"),
+    (lambda d: d.update(joints=[{"name": "a", "node_id": 0, "J_n": 1, "gera_ratio": 3}]), "joints[0].gera_ratio",
+     "'gear_ratio'"),
+])
+def test_a_typo_gets_a_did_you_mean(patch, path, near):
+    d = _base()
+    patch(d)
+    with pytest.raises(ConfigError) as e:
+        config.from_dict(d, "x.yaml")
+    assert e.value.key_path == f"x.yaml:{path}" and f"did you mean {near}?" in str(e.value), str(e.value)
+
+
+def test_scenarios_show_prints_the_resolved_config_and_hil_config_a_logs():
+    import subprocess
+    import sys
+
+    import yaml
+
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "scenarios", "--show", "paper-fig15"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    shown = config.from_dict(yaml.safe_load(r.stdout), "shown")
+    assert shown.model_dump() == config.load("paper-fig15")[0].model_dump()
+    assert "K1" in r.stdout and "encoder_cpr" in r.stdout  # every key, defaults included

@@ -62,3 +62,15 @@ def test_what_cannot_be_read_as_asked_is_one_line(two_runs, tmp_path):
         r = hil(*args, cwd=cwd)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_hil_config_prints_the_config_a_log_ran_with(two_runs):
+    import yaml
+
+    from hil import config
+
+    home, logs = two_runs
+    r = hil("config", cwd=home)  # the newest: the --duration 0.3 run
+    assert r.returncode == 0, r.stderr
+    ran = config.from_dict(yaml.safe_load(r.stdout), "log")
+    assert ran.name == "paper-fig15" and ran.duration_s == 0.3
