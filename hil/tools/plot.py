@@ -573,19 +573,25 @@ FIGURES = (("joints", fig_joints), ("task", fig_task), ("dob", fig_dob), ("laten
 
 def render(log: Log, out_dir: Path) -> tuple[list[Path], list[str]]:
     """Every figure of a loaded log into out_dir; (written PNGs, reasons for the skipped ones)."""
+    rd = RunData.from_log(log)
+    return _draw(out_dir, [(f"{log.path.stem}-{key}.png", lambda make=make: make(rd)) for key, make in FIGURES])
+
+
+def _draw(out_dir: Path, figures: list[tuple[str, object]]) -> tuple[list[Path], list[str]]:
+    """Each (file name, make) drawn and saved in out_dir; (written PNGs, reasons for the skipped ones)."""
+    out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise HilError(f"{out_dir}: cannot create the output directory ({exc.strerror})") from None
-    rd = RunData.from_log(log)
     written, skipped = [], []
-    for key, make in FIGURES:
+    for name, make in figures:
+        path = out_dir / name
         try:
-            fig = make(rd)
+            fig = make()
         except _Skip as why:
             skipped.append(str(why))
             continue
-        path = out_dir / f"{log.path.stem}-{key}.png"
         try:
             fig.savefig(path, dpi=DPI)
         except OSError as exc:
@@ -704,23 +710,6 @@ def plot_logs(logs: list[Path], out_dir: Path) -> tuple[list[Path], list[str]]:
     if len(logs) == 1:
         return plot_log(logs[0], out_dir)
     runs = [RunData.from_log(load(Path(p))) for p in logs]
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise HilError(f"{out_dir}: cannot create the output directory ({exc.strerror})") from None
     labels = run_labels(runs)
-    written, skipped = [], []
-    for key, make in (("joints", fig_compare_joints), ("task", fig_compare_task)):
-        try:
-            fig = make(runs, labels)
-        except _Skip as why:
-            skipped.append(str(why))
-            continue
-        path = out_dir / f"compare-{key}.png"
-        try:
-            fig.savefig(path, dpi=DPI)
-        except OSError as exc:
-            raise HilError(f"{path}: cannot write ({exc.strerror})") from None
-        written.append(path)
-    return written, skipped
+    return _draw(out_dir, [(f"compare-{key}.png", lambda make=make: make(runs, labels))
+                           for key, make in (("joints", fig_compare_joints), ("task", fig_compare_task))])
