@@ -291,6 +291,14 @@ def _logs(logs: list[Path] | None) -> list[Path]:
         _fail(err)
 
 
+def _one_log(logs: list[Path] | None, command: str) -> Path:
+    found = _logs(logs)
+    if len(found) > 1:
+        _fail(HilError(f"{command} takes one log, got {len(found)} ({', '.join(p.name for p in found[:3])}"
+                       f"{' ...' if len(found) > 3 else ''}): name one"))
+    return found[0]
+
+
 @app.command()
 def inspect(
     logs: LogsArg = None,
@@ -372,11 +380,7 @@ def export(
     """Write a log's raw frames with python-can's writers, for can-utils, CANoe and SavvyCAN."""
     from hil.tools.export import export_log
 
-    found = _logs(logs)
-    if len(found) > 1:
-        _fail(HilError(f"export writes one log, got {len(found)} ({', '.join(p.name for p in found[:3])}"
-                       f"{' ...' if len(found) > 3 else ''}): name one"))
-    log = found[0]
+    log = _one_log(logs, "export")
     try:
         n = export_log(log, fmt, out, bus)
     except HilError as err:
@@ -432,15 +436,13 @@ def config_of_log(log: LogsArg = None) -> None:
     """The resolved config a log was run with (its config.yaml attachment), as YAML."""
     from hil.logfile import CONFIG_YAML, load
 
-    found = _logs(log)
-    if len(found) > 1:
-        _fail(HilError(f"config shows one log's, got {len(found)}: name one"))
+    path = _one_log(log, "config")
     try:
-        att = load(found[0]).attachments.get(CONFIG_YAML)
+        att = load(path).attachments.get(CONFIG_YAML)
     except HilError as err:
         _fail(err)
     if att is None:
-        _fail(HilError(f"{found[0]}: no {CONFIG_YAML} attachment"))
+        _fail(HilError(f"{path}: no {CONFIG_YAML} attachment"))
     typer.echo(att.decode(), nl=False)
 
 

@@ -56,7 +56,7 @@ def test_a_directory_or_nothing(two_runs):
 
 def test_what_cannot_be_read_as_asked_is_one_line(two_runs, tmp_path):
     home, logs = two_runs
-    for args, cwd, needle in ((("export", *map(str, logs)), home, "export writes one log, got 2"),
+    for args, cwd, needle in ((("export", *map(str, logs)), home, "export takes one log, got 2"),
                               (("inspect",), tmp_path, "no log named and none in logs/"),
                               (("check", str(tmp_path)), tmp_path, "no .mcap log in it")):
         r = hil(*args, cwd=cwd)
