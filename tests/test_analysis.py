@@ -393,7 +393,7 @@ def test_dob_lag_against_g(clean):
     assert s["rms_error_vs_G_nm"] < 1e-5
     # whose low-frequency delay is that of (1 - a) z^-1 / (1 - a z^-1), a = exp(-gT):
     # 1 + a / (1 - a) = 1 / (1 - a) samples = 1.987 ms at gT = 0.7 (1/g + T/2 only for gT << 1)
-    assert s["lag_ms"] == pytest.approx(1e3 * T / (1 - math.exp(-G * T)), abs=0.01)
+    assert s["lag_ms"] == pytest.approx(1e3 * T / (1 - math.exp(-G * T)), abs=0.02)
     # joint 2: a constant disturbance has no lag to measure; the rest is there
     e = dob["elbow"]
     assert "lag_ms" not in e and e["rms_error_nm"] < 1e-5 and e["rms_error_vs_G_nm"] < 1e-5

@@ -69,6 +69,16 @@ def test_fig15_dob_settles(runs):
         assert d["final"] <= 1e-4, (name, d)
 
 
+def test_fig15_dob_lags_the_true_disturbance(runs):
+    """A causal first-order observer lags what it estimates. The full-band cross-correlation put
+    the estimate ahead on base_yaw and elbow (-1.06, -0.92 ms): their tau_dis is small, and the
+    estimate's own noise (velocity quantization times J_n g) comes back into the true tau_dis a
+    period later through the commanded current and the inertia error. Below g/5 the arm's own
+    disturbance decides, and the estimate lags, as it must."""
+    for name, d in runs["fig15"][1]["dob"].items():
+        assert 0.2 < d["lag_ms"] < 3.0, (name, d)
+
+
 def test_fig15_without_dob_is_ten_times_worse(runs):
     with_dob = runs["fig15"][1]["deviation"]["joint"]
     without = runs["fig15_nodob"][1]["deviation"]["joint"]

@@ -81,6 +81,10 @@ def test_paper_eq17_on_the_in_process_engine(tmp_path):
     r = run_hil("up", "paper-eq17", "--engine", "inproc", "--check", "--out", str(tmp_path), timeout=600)
     rep = _check(r, "inproc")
     assert json.dumps(rep["sensitivity_fit"])  # the limits' figures are there
+    # with a disturbance from outside the loop, the DOB lags it by G's 1/g (1.43 ms), the
+    # discrete G's a little less
+    for name, d in rep["dob"].items():
+        assert d["lag_ms"] == pytest.approx(d["expected_lag_ms"], rel=0.2), (name, d)
     from hil.tools.plot import plot_log
 
     written, _skipped = plot_log(Path(rep["log"]), tmp_path / "plots")
