@@ -341,6 +341,8 @@ class Supervisor:
                 if all(p.popen.poll() == 0 for p in workers):
                     ok = all(p.cycle >= n for p in workers)
                     self.reason = "complete" if ok else "nodes stopped before the last cycle"
+                    if ok and emu is not None:
+                        self._wait_emulator_done()
                     break
                 if not self.spec.lockstep and (
                         any(e.get("node") == "emulator" and e.get("event") == "done" for e in self.events)
@@ -359,6 +361,17 @@ class Supervisor:
             self._stop_nodes()
             for s, h in old.items():
                 signal.signal(s, h)
+
+    def _wait_emulator_done(self) -> None:
+        """The servos and the controller are through their last cycle: the emulator still steps
+        the plant over it and sends its ground truth (its `done` event) before it is stopped,
+        so a log holds the run's last period, however loaded the machine."""
+        deadline = time.monotonic() + self.spec.cfg.runtime.lockstep_timeout_s
+        while time.monotonic() < deadline and not any(
+                e.get("node") == "emulator" and e.get("event") == "done" for e in self.events):
+            self._pump(0.01)
+            if self._check() or self._stop_requested:
+                return
 
     def _stopped(self, n: int, t_start: float, done: int, ok: bool = False) -> RunResult:
         """The end of a run, however it ended: the safe stop, the nodes stopped, the result."""
