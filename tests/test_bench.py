@@ -60,6 +60,7 @@ def test_mcap_layout(runs):
     assert rep["cycles"] == 3000 and rep["frames"]["lost"] == 0 and rep["frames"]["corrupt"] == 0
     run = rep["run"]  # typed: numbers as numbers, booleans as booleans
     assert run["cycles"] == 3000 and run["dob"] is True and run["seed"] == 0 and run["period_s"] == 0.001
+    assert rep["timing"]["basis"] == "lockstep-wall-clock"  # said, so nobody reads it as real time
 
 
 def test_fig15_dob_settles(runs):
@@ -129,7 +130,7 @@ def test_ctrl_c_leaves_a_finalized_log(tmp_path, bench):
     assert stopped_in < 5.0
     path = r.stdout.strip().splitlines()[-1]
     rep = inspect_json(path)
-    assert rep["cycles"] > 0
+    assert rep["cycles"] > 0 and rep["timing"]["basis"] == "realtime"
     assert not any("early" in w for w in rep["warnings"]), rep["warnings"]
     assert "bench_interrupted" in [e["event"] for e in rep["events"]]
     assert_accrefs_answer_jointstates(Path(path))

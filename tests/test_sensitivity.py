@@ -81,6 +81,7 @@ def test_paper_eq17_on_the_in_process_engine(tmp_path):
     r = run_hil("up", "paper-eq17", "--engine", "inproc", "--check", "--out", str(tmp_path), timeout=600)
     rep = _check(r, "inproc")
     assert json.dumps(rep["sensitivity_fit"])  # the limits' figures are there
+    assert rep["timing"]["basis"] == "virtual"
     # with a disturbance from outside the loop, the DOB lags it by G's 1/g (1.43 ms), the
     # discrete G's a little less
     for name, d in rep["dob"].items():

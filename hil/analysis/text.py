@@ -28,6 +28,12 @@ def render_text(r: dict, width: int | None = None) -> str:
     for node, s in r["timing"]["node_latency_ms"].items():
         t.add_row(f"{node} latency", f"{s['p50']:.4f}", f"{s['p99']:.4f}", f"{s['max']:.4f}")
     con.print(t)
+    basis = r["timing"].get("basis")
+    if basis == "lockstep-wall-clock":
+        con.print("  (a lockstep run: process wall-clock times of a run as fast as the CPUs allowed, not "
+                  "real-time figures; deadlines do not apply)")
+    elif basis == "virtual":
+        con.print("  (the in-process engine: virtual times, a fixed hop a frame; nothing here was measured)")
     con.print(f"deadline misses {r['timing']['deadline_misses']}   jitter {r['timing']['jitter_ms']:.4f} ms   "
               f"cycle-time violations {r['timing'].get('cycle_time_violations', 0)}")
     bad = {k: v["cycle_time_violations"] for k, v in r["frames"].get("per_message", {}).items()

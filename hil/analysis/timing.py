@@ -135,4 +135,14 @@ def timing_figures(view) -> dict:
         node_lat["controller"] = _stats_ms(ct.controller())
     timing["deadline_misses"] = ct.deadline_misses(view.period) if view.realtime else 0
     timing["node_latency_ms"] = node_lat
+    timing["basis"] = timing_basis(view)
     return timing
+
+
+def timing_basis(view) -> str:
+    """What the times of this log measure: real time, a lockstep run's wall clock (as fast as
+    the CPUs allowed: no real-time figure, no deadlines), or the in-process engine's virtual
+    time (a fixed hop a frame: nothing measured)."""
+    if view.meta.get("engine") == "inproc":
+        return "virtual"
+    return "realtime" if view.realtime else "lockstep-wall-clock"
