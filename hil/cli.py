@@ -355,8 +355,8 @@ def plot(
     from hil.tools.plot import plot_logs
 
     logs = _logs(logs)
-    try:
-        paths, skipped = plot_logs(logs, out)
+    try:  # stderr says what is being drawn: a 12-joint log's figures take seconds each
+        paths, skipped = plot_logs(logs, out, lambda name: typer.echo(f"hil plot: drawing {name}", err=True))
     except HilError as err:
         _fail(err)
     except Exception as err:  # noqa: BLE001 - one line, never a traceback without --debug

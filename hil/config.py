@@ -73,8 +73,8 @@ class RobotConfig(_Strict):
 
 class ControlConfig(_Strict):
     space: Literal["joint", "task"] = "joint"
-    K1: Pos = 90.0  # 1/s (Table 2)
-    K2: Pos = 2000.0  # 1/s^2 (Table 2)
+    K1: Pos = 90.0  # 1/s, velocity gain of eq. (16) (Table 2)
+    K2: Pos = 2000.0  # 1/s^2, position gain of eq. (16) (Table 2)
     dls_threshold: Pos = 0.02  # smallest singular value of J_aco below which DLS is used
     dls_damping: Pos = 0.05  # lambda_max of the damped least squares
 

@@ -6,6 +6,9 @@ and the bias acceleration J_aco_dot q_dot (eq. 12), all in the world frame.
 
 from __future__ import annotations
 
+import os
+import sys
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -17,9 +20,26 @@ from hil.errors import ConfigError
 WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
+@contextmanager
+def _quiet_stderr():
+    """File descriptor 2 pointed at /dev/null for the block: urdfdom (C++) prints its parse errors
+    there itself, before Pinocchio raises the error we report in one line."""
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        sys.stderr.flush()
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def load_model(urdf: Path, joint_names: list[str]) -> pin.Model:
     try:
-        model = pin.buildModelFromUrdf(str(urdf))
+        with _quiet_stderr():
+            model = pin.buildModelFromUrdf(str(urdf))
     except Exception as exc:
         raise ConfigError("robot.urdf", f"a URDF Pinocchio can load ({exc})", str(urdf)) from None
     names = [model.names[i] for i in range(1, model.njoints)]

@@ -228,6 +228,14 @@ def test_bad_yaml_key_and_missing_urdf(tmp_path):
     assert r.returncode != 0 and "robot.urdf" in r.stderr and "Traceback" not in r.stderr
     r = run_hil("--debug", "up", str(nourdf), "--out", str(tmp_path), timeout=60)
     assert "Traceback" in r.stderr
+    notxml = tmp_path / "notxml.urdf"  # urdfdom prints its own parse error in C++: kept off the terminal
+    notxml.write_text("not xml")
+    bad = tmp_path / "badurdf.yaml"
+    bad.write_text(f"trajectory: {{kind: joint_ptp, points: [[0, 0, 0]]}}\nrobot: {{urdf: {notxml}}}\n")
+    r = run_hil("up", str(bad), "--out", str(tmp_path), timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode != 0 and len(lines) == 1 and lines[0].startswith("hil: error: config error at robot.urdf"), \
+        r.stderr
 
 
 def test_packed_channel_equals_the_raw_channel(runs):

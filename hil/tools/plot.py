@@ -571,14 +571,16 @@ FIGURES = (("joints", fig_joints), ("task", fig_task), ("dob", fig_dob), ("laten
            ("busload", fig_busload), ("sensitivity", fig_sensitivity))
 
 
-def render(log: Log, out_dir: Path) -> tuple[list[Path], list[str]]:
+def render(log: Log, out_dir: Path, progress=None) -> tuple[list[Path], list[str]]:
     """Every figure of a loaded log into out_dir; (written PNGs, reasons for the skipped ones)."""
     rd = RunData.from_log(log)
-    return _draw(out_dir, [(f"{log.path.stem}-{key}.png", lambda make=make: make(rd)) for key, make in FIGURES])
+    return _draw(out_dir, [(f"{log.path.stem}-{key}.png", lambda make=make: make(rd)) for key, make in FIGURES],
+                 progress)
 
 
-def _draw(out_dir: Path, figures: list[tuple[str, object]]) -> tuple[list[Path], list[str]]:
-    """Each (file name, make) drawn and saved in out_dir; (written PNGs, reasons for the skipped ones)."""
+def _draw(out_dir: Path, figures: list[tuple[str, object]], progress=None) -> tuple[list[Path], list[str]]:
+    """Each (file name, make) drawn and saved in out_dir, `progress(name)` told before each;
+    (written PNGs, reasons for the skipped ones)."""
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -587,6 +589,8 @@ def _draw(out_dir: Path, figures: list[tuple[str, object]]) -> tuple[list[Path],
     written, skipped = [], []
     for name, make in figures:
         path = out_dir / name
+        if progress is not None:
+            progress(name)
         try:
             fig = make()
         except _Skip as why:
@@ -600,9 +604,9 @@ def _draw(out_dir: Path, figures: list[tuple[str, object]]) -> tuple[list[Path],
     return written, skipped
 
 
-def plot_log(log: Path, out_dir: Path) -> tuple[list[Path], list[str]]:
+def plot_log(log: Path, out_dir: Path, progress=None) -> tuple[list[Path], list[str]]:
     """`hil plot`: load the MCAP (HilError if it is missing or not a bench log) and render."""
-    return render(load(Path(log)), Path(out_dir))
+    return render(load(Path(log)), Path(out_dir), progress)
 
 
 # ------------------------------------------------------------------ several runs
@@ -704,12 +708,13 @@ def fig_compare_task(runs: list[RunData], labels: list[str]):
     return fig
 
 
-def plot_logs(logs: list[Path], out_dir: Path) -> tuple[list[Path], list[str]]:
+def plot_logs(logs: list[Path], out_dir: Path, progress=None) -> tuple[list[Path], list[str]]:
     """`hil plot A.mcap B.mcap ...`: one log's figures, or, for several, the figures that
-    overlay them (compare-joints.png, compare-task.png), each run labelled by its settings."""
+    overlay them (compare-joints.png, compare-task.png), each run labelled by its settings;
+    `progress(file name)` is told before each figure is drawn."""
     if len(logs) == 1:
-        return plot_log(logs[0], out_dir)
+        return plot_log(logs[0], out_dir, progress)
     runs = [RunData.from_log(load(Path(p))) for p in logs]
     labels = run_labels(runs)
     return _draw(out_dir, [(f"compare-{key}.png", lambda make=make: make(runs, labels))
-                           for key, make in (("joints", fig_compare_joints), ("task", fig_compare_task))])
+                           for key, make in (("joints", fig_compare_joints), ("task", fig_compare_task))], progress)
