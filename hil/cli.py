@@ -19,19 +19,24 @@ from hil.errors import HilError
 STARTED = time.monotonic()  # the interpreter and the CLI are up: a node's start-up phases go on from here
 PROGRESS_S = 5.0  # `hil up` with stderr piped: a progress line this often
 
+# plain help, as CAN tools print theirs: flags without a type, values with a metavar
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  rich_markup_mode=None,
                   help="HIL bench for robot manipulators: DOB joint servos, a task-space controller and a "
                        "Pinocchio emulator over CAN, recorded to MCAP.")
 STATE = {"debug": False}
 
 BusOpt = Annotated[Optional[list[str]], typer.Option(
-    "--bus", help="udp | socketcan | auto | INTERFACE[:CHANNEL] for both buses, or control=SPEC / drive=SPEC")]
+    "--bus", metavar="SPEC",
+    help="udp | socketcan | auto | INTERFACE[:CHANNEL] for both buses, or control=SPEC / drive=SPEC")]
 LockOpt = Annotated[bool, typer.Option("--lockstep", help="deterministic, as fast as the CPUs allow")]
-DurOpt = Annotated[Optional[float], typer.Option("--duration", help="run length in seconds (default: the scenario's)")]
-SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="seed of every random disturbance")]
+DurOpt = Annotated[Optional[float], typer.Option("--duration", metavar="SECONDS",
+                                                 help="run length in seconds (default: the scenario's)")]
+SeedOpt = Annotated[Optional[int], typer.Option("--seed", metavar="N", help="seed of every random disturbance")]
 DobOpt = Annotated[bool, typer.Option("--no-dob", help="set tau_dis_hat to 0, for comparison runs")]
 DataIdOpt = Annotated[Optional[str], typer.Option(
-    "--data-id", help="the run's 16-bit E2E data ID (0x1A2B), CRC'd with every control frame, never sent")]
+    "--data-id", metavar="ID",
+    help="the run's 16-bit E2E data ID (0x1A2B), CRC'd with every control frame, never sent")]
 
 
 def _data_id(text: str | None) -> int | None:
@@ -90,11 +95,13 @@ def _interrupted(*_a) -> None:
 
 @app.command()
 def up(
-    scenario: Annotated[str, typer.Argument(help="scenario name (paper-fig15, paper-fig16, ...) or YAML file")]
+    scenario: Annotated[str, typer.Argument(help="scenario name (paper-fig15, paper-fig16, ...) or YAML file",
+                                            metavar="SCENARIO")]
     = "paper-fig15",
     lockstep: LockOpt = False,
     duration: DurOpt = None,
-    out: Annotated[Path, typer.Option("--out", help="directory for the MCAP log")] = Path("logs"),
+    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="directory for the MCAP log")] = \
+        Path("logs"),
     bus: BusOpt = None,
     no_dob: DobOpt = False,
     seed: SeedOpt = None,
@@ -107,12 +114,14 @@ def up(
                                      "what each node got")] = False,
     check: Annotated[bool, typer.Option("--check", help="at the end, apply the scenario's limits to "
                                         "the log, as `hil check` does")] = False,
-    junit: Annotated[Optional[Path], typer.Option("--junit", help="with --check: JUnit XML here")] = None,
-    engine: Annotated[str, typer.Option("--engine", help="processes: one OS process a node on real buses; "
+    junit: Annotated[Optional[Path], typer.Option("--junit", metavar="FILE",
+                                                  help="with --check: JUnit XML here")] = None,
+    engine: Annotated[str, typer.Option("--engine", metavar="NAME",
+                                        help="processes: one OS process a node on real buses; "
                                         "inproc: every node core in one process, lockstep, for fast "
                                         "campaigns")] = "processes",
     data_id: Annotated[Optional[str], typer.Option(
-        "--data-id", help="pin the run's 16-bit E2E data ID (default: a random one per run), e.g. to "
+        "--data-id", metavar="ID", help="pin the run's 16-bit E2E data ID (default: a random one per run), e.g. to "
                           "reproduce a lockstep run's frames byte for byte")] = None,
 ) -> None:
     """Start the whole bench, show live status, stop cleanly at the end or on Ctrl-C."""
@@ -240,14 +249,14 @@ def _check_logs(logs: list[Path], limits: Path | None, junit: Path | None, to_st
 def node(
     role: Annotated[str, typer.Argument(help="recorder | emulator | servo | controller")],
     scenario: Annotated[str, typer.Argument(help="scenario name or YAML file")] = "paper-fig15",
-    joint: Annotated[Optional[int], typer.Option("--joint", help="servo: joint index")] = None,
+    joint: Annotated[Optional[int], typer.Option("--joint", metavar="J", help="servo: joint index")] = None,
     lockstep: LockOpt = False,
     duration: DurOpt = None,
     bus: BusOpt = None,
     no_dob: DobOpt = False,
     no_torque: Annotated[bool, typer.Option("--no-torque", help="servo: send zero torque")] = False,
     seed: SeedOpt = None,
-    out: Annotated[Optional[Path], typer.Option("--out", help="recorder: MCAP file")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", metavar="FILE", help="recorder: MCAP file")] = None,
     free_run: Annotated[bool, typer.Option("--free-run", help="emulator: stream like real drives from "
                                            "power-on, armed or not")] = False,
     serve_after: Annotated[bool, typer.Option("--serve-after", hidden=True,
@@ -335,9 +344,9 @@ def inspect(
 @app.command()
 def check(
     logs: LogsArg = None,
-    limits: Annotated[Optional[Path], typer.Option("--limits", help="YAML limits file (default: the "
+    limits: Annotated[Optional[Path], typer.Option("--limits", metavar="FILE", help="YAML limits file (default: the "
                                                    "scenario's limits recorded in the log)")] = None,
-    junit: Annotated[Optional[Path], typer.Option("--junit", help="write JUnit XML here (one suite a log)")] = None,
+    junit: Annotated[Optional[Path], typer.Option("--junit", metavar="FILE", help="write JUnit XML here (one suite a log)")] = None,
 ) -> None:
     """Apply limits (a --json key path, wildcards allowed, an operator, a threshold) to a log, or
     to each of several; exit 1 when any fails."""
@@ -347,7 +356,7 @@ def check(
 @app.command()
 def plot(
     logs: LogsArg = None,
-    out: Annotated[Path, typer.Option("--out", help="directory for the PNG figures")] = Path("plots"),
+    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="directory for the PNG figures")] = Path("plots"),
 ) -> None:
     """PNG figures of a run: joint tracking (Fig. 15), task path (Fig. 16), DOB estimate,
     latency histograms and bus load. Several runs: their joint and tool deviations overlaid,
@@ -373,9 +382,9 @@ def plot(
 @app.command()
 def export(
     logs: LogsArg = None,
-    fmt: Annotated[str, typer.Option("--format", help="candump | asc | blf | csv")] = "candump",
-    out: Annotated[Path, typer.Option("--out", help="output file")] = Path("export.log"),
-    bus: Annotated[str, typer.Option("--bus", help="control | drive | all")] = "all",
+    fmt: Annotated[str, typer.Option("--format", metavar="FORMAT", help="candump | asc | blf | csv")] = "candump",
+    out: Annotated[Path, typer.Option("--out", metavar="FILE", help="output file")] = Path("export.log"),
+    bus: Annotated[str, typer.Option("--bus", metavar="BUS", help="control | drive | all")] = "all",
 ) -> None:
     """Write a log's raw frames with python-can's writers, for can-utils, CANoe and SavvyCAN."""
     from hil.tools.export import export_log
@@ -395,7 +404,7 @@ def export(
 @app.command()
 def scenarios(
     as_json: Annotated[bool, typer.Option("--json", help="name, description, joints and duration of each")] = False,
-    show: Annotated[Optional[str], typer.Option("--show", help="print this scenario's (or YAML file's) "
+    show: Annotated[Optional[str], typer.Option("--show", metavar="NAME", help="print this scenario's (or YAML file's) "
                                                 "resolved config: every key, defaults included")] = None,
 ) -> None:
     """Every shipped scenario, with its description: what `hil up NAME` runs. The files are in
