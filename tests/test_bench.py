@@ -61,6 +61,9 @@ def test_mcap_layout(runs):
     run = rep["run"]  # typed: numbers as numbers, booleans as booleans
     assert run["cycles"] == 3000 and run["dob"] is True and run["seed"] == 0 and run["period_s"] == 0.001
     assert rep["timing"]["basis"] == "lockstep-wall-clock"  # said, so nobody reads it as real time
+    # no cycle-time violation from wall-clock pacing: heartbeats are judged on the cycle they carry
+    assert rep["timing"]["cycle_time_violations"] == 0, {
+        k: v["cycle_time_violations"] for k, v in rep["frames"]["per_message"].items() if v.get("cycle_time_violations")}
 
 
 def test_fig15_dob_settles(runs):

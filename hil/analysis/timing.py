@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from hil.analysis.pairing import median_int as _median  # noqa: F401 - the name tests use
+from hil.protocol.codec import NODE_RECORDER
 
 
 def cycle_time_violations(t: np.ndarray, cycle_ms: float, lockstep: bool, t_sample: np.ndarray,
@@ -49,8 +50,10 @@ def cycle_time_check(view, per_msg: dict[str, dict]) -> int:
     E2E counter's: the servos wait for AccRef(k) on sample k+1, so AccRef(k), MonitorJoint(k)
     and JointState(k) often arrive after sample k+1 (a third of the cycles in a fig15 run),
     which the sample mapping would count as 2-cycle gaps. NodeStatus counts heartbeats, not
-    cycles, and drive frames have no counter: those are mapped by the sample. A frame that fails
-    its E2E CRC is not a reception here (a receiver discards it)."""
+    cycles: in lockstep a node's is judged on the cycle it carries (`Cycle`), the recorder's,
+    paced by the wall clock by design, not at all. Drive frames have no counter: those are
+    mapped by the sample. A frame that fails its E2E CRC is not a reception here (a receiver
+    discards it)."""
     clock, lockstep = view.clock, view.lockstep
     total = 0
     for bus, db in view.dbs.items():
@@ -62,7 +65,16 @@ def cycle_time_check(view, per_msg: dict[str, dict]) -> int:
             t = clock.in_run(d[0].t if d is not None else fr.t[:0])
             k = None
             has_counter = any(sg.name == "Counter" for sg in m.signals)
-            if lockstep and bus == "control" and has_counter and not m.name.startswith("NodeStatus"):
+            if lockstep and m.name == f"NodeStatus_{NODE_RECORDER}":
+                continue  # the recorder's heartbeat runs on the wall clock by design: no lockstep figure
+            if lockstep and bus == "control" and m.name.startswith("NodeStatus") and d is not None:
+                # a node's heartbeat every 10th of its own cycles: judged on the cycle it carries, not
+                # on where lockstep's order puts it among the samples
+                ft = d[0].t
+                run = (slice(np.searchsorted(ft, clock.t_sample[0]), np.searchsorted(ft, clock.t_end, side="right"))
+                       if clock.cycles else slice(None))  # the frames `in_run` keeps
+                k = np.asarray(d[1]["Cycle"], np.int64)[run]
+            elif lockstep and bus == "control" and has_counter and not m.name.startswith("NodeStatus"):
                 k = d[1].cycle if d is not None else np.array([], np.int64)
             v = cycle_time_violations(t, m.cycle_time, lockstep, clock.t_sample, view.period, k)
             key = m.name if bus == "control" or m.name not in per_msg else f"{bus}_{m.name}"
