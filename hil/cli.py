@@ -152,8 +152,7 @@ def up(
         if engine == "processes":
             # a bus in use is refused; real drives (--no-emulator) are expected to talk on theirs
             spec.probe(emulator=not no_emulator)
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        path = out / f"{cfg.name}-{stamp}{'-nodob' if no_dob else ''}.mcap"
+        path = _new_log_path(out, f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}{'-nodob' if no_dob else ''}")
         where = ("in-process engine" if engine == "inproc" else
                  ", ".join(rb.describe() for rb in spec.buses.values()))
         typer.echo(f"hil: {cfg.name}: {cfg.cycles} cycles of {cfg.period_s * 1e3:g} ms, "
@@ -205,6 +204,15 @@ def up(
     if check and res.path.exists():
         code = max(code, _check_log(res.path, None, junit, to_stderr=True))  # stdout: the log path
     raise typer.Exit(code)
+
+
+def _new_log_path(out: Path, stem: str) -> Path:
+    """out/stem.mcap, or stem-2.mcap, -3, ... where a run of the same second took it."""
+    path, n = out / f"{stem}.mcap", 1
+    while path.exists():
+        n += 1
+        path = out / f"{stem}-{n}.mcap"
+    return path
 
 
 def _check_log(log: Path, limits: Path | None, junit: Path | None, to_stderr: bool = False) -> int:
