@@ -25,16 +25,30 @@ def test_fault_scenario_passes_its_limits(tmp_path, scenario):
     r = run_hil("up", scenario, "--lockstep", "--bus", "udp", "--check", "--out", str(tmp_path), timeout=300)
     assert r.returncode == 0, r.stderr
     assert "0 failed" in r.stderr and "Traceback" not in r.stderr
-    if scenario == "fault-kill":  # at_s is on the run's clock: the kill lands at its cycle, mid-move
-        import json
 
-        from mcap.reader import make_reader
+def _kill_cycle(log: str) -> int:
+    import json
 
-        with open(r.stdout.strip().splitlines()[-1], "rb") as fh:
-            events = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=["/hil/events"])]
-        (kill,) = [e for e in events if e["event"] == "fault_injected"]
-        at = round(config.load(scenario)[0].faults[0].at_s / 1e-3)
-        assert at <= kill["cycle"] < at + 300, kill
+    from mcap.reader import make_reader
+
+    with open(log, "rb") as fh:
+        events = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=["/hil/events"])]
+    (kill,) = [e for e in events if e["event"] == "fault_injected"]
+    return kill["cycle"]
+
+
+def test_a_kill_lands_at_its_cycle_every_time(tmp_path):
+    """fault-kill's at_s is on the run's clock: the servo crashes at that cycle of its own, in
+    every run however fast the machine, inside the move its description names."""
+    cfg = config.load("fault-kill")[0]
+    at = cfg.faults[0].start_cycle(cfg.period_s)
+    move = cfg.trajectory.dwell_s / cfg.period_s, (cfg.trajectory.dwell_s + cfg.trajectory.move_s) / cfg.period_s
+    cycles = []
+    for i in range(2):
+        r = run_hil("up", "fault-kill", "--lockstep", "--bus", "udp", "--out", str(tmp_path / str(i)), timeout=300)
+        assert r.returncode == 0, r.stderr
+        cycles.append(_kill_cycle(r.stdout.strip().splitlines()[-1]))
+    assert cycles == [at, at] and move[0] < at < move[1], (cycles, at, move)
 
 
 @pytest.mark.parametrize("scenario", [n for n in FAULTS if all(f.kind != "kill" for f in config.load(n)[0].faults)])

@@ -11,8 +11,9 @@ frames and the sender's cycle in, frames out; both engines run it on every node'
 - babble: the node floods `frames_per_cycle` frames of the highest-priority 11-bit ID,
   which no DBC message has, for `duration_s`: the bus load shows it, receivers filter it.
 
-The other kinds act elsewhere: kill in the supervisor; encoder_stuck, encoder_dropout and
-drive_error in the emulated drives (`hil.emulator.core`).
+The other kinds act elsewhere: kill in the node's runner (`crash_at`; the recorder's, which
+has no cycles, in the supervisor); encoder_stuck, encoder_dropout and drive_error in the
+emulated drives (`hil.emulator.core`).
 
 A kill, and an encoder dropout in lockstep (a missing input is a timeout and a fault), end
 the run: `stopping_nodes` names the node whose stop is then the expected response.
@@ -61,6 +62,10 @@ class FaultPlan:
         self.lost_off_bus = 0  # frames it could not send, or never heard, while off the bus
         self.events: list[tuple[str, dict]] = []
         self.active = bool(self.hits or self.babble or self.off)
+        # kill: the node's own crash (SIGKILL) at this cycle of its own, so a lockstep run is
+        # killed at the same frame every time (the runner acts on it: `Node.flush`)
+        self.crash_at = min((f.start_cycle(T) for f in cfg.faults if f.kind == "kill" and f.node == node),
+                            default=None)
 
     def off_bus(self, cycle: int, now: float) -> bool:
         """The node is off the bus (bus_off): its frames are lost both ways."""

@@ -196,6 +196,10 @@ class Node:
     def flush(self, core, buses: dict[str, can.BusABC], plan=None) -> None:
         """Send what the core has still to send (through the run's injected faults, `plan`),
         and report its events."""
+        if plan is not None and plan.crash_at is not None and core.k >= plan.crash_at:
+            # an injected kill: said first (the supervisor logs it), then the crash itself
+            self.status.event("fault_injected", kind="kill", target=self.name, cycle=core.k)
+            os.kill(os.getpid(), signal.SIGKILL)
         frames = core.take()
         if plan is not None and plan.active:
             frames = plan.outgoing(frames, core.k, self.clock.now())

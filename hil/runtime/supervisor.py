@@ -324,7 +324,8 @@ class Supervisor:
             workers = self._role("servo") + self._role("controller")
             emu = next(iter(self._role("emulator")), None)
             rate_t, rate_c = time.monotonic(), 0
-            kills = [f for f in cfg.faults if f.kind == "kill"]
+            # a kill of the recorder, which counts no cycles; the other nodes crash at their own cycle
+            kills = [f for f in cfg.faults if f.kind == "kill" and f.node == "recorder"]
             while True:
                 self._pump(0.01 if kills else 0.05)
                 done = emu.cycle if emu is not None and not self.spec.lockstep else min(p.cycle for p in workers)
