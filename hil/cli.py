@@ -449,10 +449,19 @@ def scenarios(
 
 
 @app.command(name="config")
-def config_of_log(log: LogsArg = None) -> None:
+def config_of_log(
+    log: LogsArg = None,
+    reference: Annotated[bool, typer.Option("--reference", help="print the config reference instead: every "
+                                            "key with its type, default and meaning (docs/config.md)")] = False,
+) -> None:
     """The resolved config a log was run with (its config.yaml attachment), as YAML."""
     from hil.logfile import CONFIG_YAML, load
 
+    if reference:
+        from hil.config import reference as config_reference
+
+        typer.echo(config_reference(), nl=False)
+        return
     path = _one_log(log, "config")
     try:
         att = load(path).attachments.get(CONFIG_YAML)

@@ -44,15 +44,15 @@ class PlantJoint(_Strict):
 
 
 class JointConfig(_Strict):
-    name: str
-    node_id: int = Field(ge=0, le=63)
-    gear_ratio: Pos = 100.0
-    direction: Literal[1, -1] = 1
+    name: str  # the URDF joint's name
+    node_id: int = Field(ge=0, le=63)  # its drive's CAN node id (ODrive axis0.config.can.node_id)
+    gear_ratio: Pos = 100.0  # motor turns per joint turn
+    direction: Literal[1, -1] = 1  # 1 or -1: the motor's sense against the joint's
     J_n: Pos  # kg m^2 nominal inertia, joint side (eq. 2)
     K_tn: Pos = 10.0  # N m/A nominal torque constant, joint side
     tau_max: Pos = 60.0  # N m, joint-side torque limit applied by the servo
     g: Pos = 700.0  # DOB cut-off, rad/s (Table 2)
-    plant: PlantJoint = PlantJoint()
+    plant: PlantJoint = PlantJoint()  # the true joint (the emulator's; never seen by the servo)
 
 
 def _arm3_joints() -> list[JointConfig]:
@@ -67,12 +67,12 @@ def _arm3_joints() -> list[JointConfig]:
 
 
 class RobotConfig(_Strict):
-    urdf: str = BUILTIN_URDF
-    tool_frame: str = "tool0"
+    urdf: str = BUILTIN_URDF  # builtin:<name> or a URDF file path
+    tool_frame: str = "tool0"  # the URDF frame whose position is x (eq. 10)
 
 
 class ControlConfig(_Strict):
-    space: Literal["joint", "task"] = "joint"
+    space: Literal["joint", "task"] = "joint"  # joint (eq. 16) or task (eq. 20-21)
     K1: Pos = 90.0  # 1/s, velocity gain of eq. (16) (Table 2)
     K2: Pos = 2000.0  # 1/s^2, position gain of eq. (16) (Table 2)
     dls_threshold: Pos = 0.02  # smallest singular value of J_aco below which DLS is used
@@ -80,30 +80,30 @@ class ControlConfig(_Strict):
 
 
 class JointPTP(_Strict):
-    kind: Literal["joint_ptp"] = "joint_ptp"
+    kind: Literal["joint_ptp"] = "joint_ptp"  # joint-space point-to-point moves
     points: Annotated[list[list[float]], Field(min_length=1)]  # rad, first = start
     move_s: Pos = 1.0  # duration of each quintic move
     dwell_s: NonNeg = 0.5  # rest at each point after the move (and before the first)
 
 
 class LineSegment(_Strict):
-    type: Literal["line"] = "line"
+    type: Literal["line"] = "line"  # a straight line
     to: Vec3  # m
-    duration_s: Pos
+    duration_s: Pos  # s, a quintic time law along it
 
 
 class CircleSegment(_Strict):
-    type: Literal["circle"] = "circle"
+    type: Literal["circle"] = "circle"  # an arc about `center`
     center: Vec3  # m
-    axis: Vec3 = [0.0, 0.0, 1.0]
-    angle_rad: float = 6.283185307179586
-    duration_s: Pos
+    axis: Vec3 = [0.0, 0.0, 1.0]  # the arc's axis (right-handed)
+    angle_rad: float = 6.283185307179586  # rad swept
+    duration_s: Pos  # s, a quintic time law along it
 
 
 class TaskPath(_Strict):
-    kind: Literal["task_path"] = "task_path"
+    kind: Literal["task_path"] = "task_path"  # a tool path of line and circle segments
     start_q: list[float]  # rad: start configuration; the path starts at its FK
-    segments: Annotated[list[Union[LineSegment, CircleSegment]], Field(min_length=1)]
+    segments: Annotated[list[Union[LineSegment, CircleSegment]], Field(min_length=1)]  # in order, from the start's tool position
     dwell_s: NonNeg = 0.3  # rest before the first segment
 
 
@@ -116,8 +116,8 @@ class Contact(_Strict):
     """A constant external force at the tool frame, active during [t_on, t_off)."""
 
     force: Vec3  # N, world frame
-    t_on: NonNeg = 0.0
-    t_off: Pos = 1e9
+    t_on: NonNeg = 0.0  # s of the run
+    t_off: Pos = 1e9  # s of the run
 
 
 class Waveform(_Strict):
@@ -128,11 +128,11 @@ class Waveform(_Strict):
     finite); noise: [w_lo, w_hi], band-limited noise of RMS `amplitude` (64 seeded random-
     phase sines across the band)."""
 
-    kind: Literal["step", "sine", "multisine", "chirp", "noise"]
-    amplitude: float
-    w_rad_s: list[Pos] = []
-    start_s: NonNeg = 0.0
-    stop_s: Pos = 1e9
+    kind: Literal["step", "sine", "multisine", "chirp", "noise"]  # the waveform's kind (see above)
+    amplitude: float  # N m (a torque), or the scale of `force` (a force profile)
+    w_rad_s: list[Pos] = []  # rad/s: the frequencies, by kind
+    start_s: NonNeg = 0.0  # s of the run
+    stop_s: Pos = 1e9  # s of the run (exclusive)
 
     @model_validator(mode="after")
     def _frequencies(self):
@@ -161,16 +161,16 @@ class ForceProfile(Waveform):
     default 1), in the world frame or the tool frame (it turns with the tool)."""
 
     amplitude: float = 1.0
-    force: Vec3
-    frame: Literal["world", "tool"] = "world"
+    force: Vec3  # N, a vector
+    frame: Literal["world", "tool"] = "world"  # world (a fixed direction) or tool (turns with the tool)
 
 
 class PayloadChange(_Strict):
     """At `at_s` the payload becomes this one (a pick-up; mass 0: a drop), unknown to the
     controller and the servos as the initial one is."""
 
-    at_s: NonNeg
-    mass: NonNeg
+    at_s: NonNeg  # s of the run
+    mass: NonNeg  # kg; 0 drops it
     com: Vec3 = [0.0, 0.0, 0.0]  # m, in the tool frame
 
 
@@ -188,43 +188,43 @@ class DriveConfig(_Strict):
 
 class EmulatorConfig(_Strict):
     substeps: int = Field(4, ge=1, le=100)  # integration and encoder-PLL substeps per period
-    gravity: Vec3 = [0.0, 0.0, -9.81]
-    payload: Payload = Payload()
-    contact: Contact | None = None
+    gravity: Vec3 = [0.0, 0.0, -9.81]  # m/s^2, world frame
+    payload: Payload = Payload()  # a payload at the tool frame from the start
+    contact: Contact | None = None  # a constant tool force over a window
     disturbances: list[TorqueDisturbance] = []  # per-joint torque disturbances (seeded)
     forces: list[ForceProfile] = []  # tool-frame force profiles
     payload_changes: list[PayloadChange] = []  # pick-ups and drops, in time order
     pll_bandwidth: Pos = 2000.0  # rad/s: drive-side encoder PLL (ODrive encoder.config.bandwidth)
     heartbeat_period_s: Pos = 0.01  # ODrive heartbeat_rate_ms; encoder estimates go every period_s
-    drive: DriveConfig = DriveConfig()
+    drive: DriveConfig = DriveConfig()  # the emulated ODrive axes
 
 
 class ServoConfig(_Strict):
     stale_cycles: int = Field(5, ge=1)  # AccRef older than this -> hold
     hold_K1: Pos = 60.0  # local hold: q_ddot_ref = -K1 q_dot - K2 (q - q_hold)
-    hold_K2: Pos = 900.0
-    bringup_timeout_s: Pos = 2.0
+    hold_K2: Pos = 900.0  # 1/s^2, local hold's position gain
+    bringup_timeout_s: Pos = 2.0  # s for the drive to reach closed loop before the axis is not driven
     encoder_timeout_s: Pos = 1.0  # realtime: no encoder estimate this long is a fault (axis set idle)
     stop_hold_s: Pos = 0.05  # a controlled stop (category 1): hold on the DOB loop this long, then IDLE
 
 
 class BusConfig(_Strict):
     spec: str = "auto"  # auto | udp | socketcan | <python-can interface>[:channel]
-    channel: str
-    bitrate: int = Field(1_000_000, gt=0)
+    channel: str  # vcanN (socketcan) or a udp group
+    bitrate: int = Field(1_000_000, gt=0)  # bit/s, nominal: the load is figured at it
     data_bitrate: int | None = None  # CAN FD data phase; None = classic CAN
-    udp_port: int = Field(ge=1024, le=65535)
+    udp_port: int = Field(ge=1024, le=65535)  # the udp backend's port
 
 
 class BusesConfig(_Strict):
-    control: BusConfig = BusConfig(channel="vcan0", data_bitrate=5_000_000, udp_port=43120)
-    drive: BusConfig = BusConfig(channel="vcan1", udp_port=43121)
+    control: BusConfig = BusConfig(channel="vcan0", data_bitrate=5_000_000, udp_port=43120)  # CAN FD: the control frames
+    drive: BusConfig = BusConfig(channel="vcan1", udp_port=43121)  # classic CAN: ODrive CANSimple
 
 
 class Limit(_Strict):
     key: str  # a `hil inspect --json` key path; '*' matches one level
-    op: Literal["<=", "<", ">=", ">", "=="]
-    value: float
+    op: Literal["<=", "<", ">=", ">", "=="]  # <=, <, >=, > or ==
+    value: float  # the threshold
 
 
 class RuntimeConfig(_Strict):
@@ -238,10 +238,10 @@ class RuntimeConfig(_Strict):
 class Fault(_Strict):
     """One injected fault, from `at_cycle` (or `at_s`) on. Where each is applied: `hil.runtime.faults`."""
 
-    kind: Literal["kill", "drop", "delay", "corrupt", "babble", "bus_off", "encoder_stuck", "encoder_dropout",
+    kind: Literal["kill", "drop", "delay", "corrupt", "babble", "bus_off", "encoder_stuck", "encoder_dropout",  # the fault (section 6b)
                   "drive_error"]
-    at_cycle: int | None = Field(None, ge=0)
-    at_s: NonNeg | None = None
+    at_cycle: int | None = Field(None, ge=0)  # the run's cycle it starts at (or at_s)
+    at_s: NonNeg | None = None  # s of the run it starts at, counted in cycles (or at_cycle)
     node: str | None = None  # kill: the node (servo<j>, controller, emulator, recorder); babble: the sender; bus_off
     message: str | None = None  # drop, delay, corrupt: a resolved control message, e.g. AccRef_J1
     count: int = Field(1, ge=1)  # drop, delay, corrupt: that many frames of it, from the start on
@@ -267,20 +267,20 @@ class Fault(_Strict):
 
 
 class Config(_Strict):
-    name: str = "custom"
-    description: str = ""
+    name: str = "custom"  # the run's name, in its log's file name (a scenario's is its file name)
+    description: str = ""  # what the scenario shows (`hil scenarios`)
     period_s: Pos = 0.001  # T (Table 2)
-    duration_s: Pos = 3.0
-    seed: int = 0
-    robot: RobotConfig = RobotConfig()
-    control: ControlConfig = ControlConfig()
-    joints: Annotated[list[JointConfig], Field(min_length=1)] = Field(default_factory=_arm3_joints)
-    trajectory: Annotated[Union[JointPTP, TaskPath], Field(discriminator="kind")]
-    emulator: EmulatorConfig = EmulatorConfig()
-    servo: ServoConfig = ServoConfig()
-    buses: BusesConfig = BusesConfig()
-    runtime: RuntimeConfig = RuntimeConfig()
-    limits: list[Limit] = []
+    duration_s: Pos = 3.0  # s of bench time: cycles = round(duration_s / period_s)
+    seed: int = 0  # seeds every random term (ripple phase, encoder offset, noise, drop probabilities)
+    robot: RobotConfig = RobotConfig()  # the arm's model
+    control: ControlConfig = ControlConfig()  # eq. (16) or (20)-(21)
+    joints: Annotated[list[JointConfig], Field(min_length=1)] = Field(default_factory=_arm3_joints)  # one per URDF joint, in order
+    trajectory: Annotated[Union[JointPTP, TaskPath], Field(discriminator="kind")]  # joint_ptp or task_path
+    emulator: EmulatorConfig = EmulatorConfig()  # the emulated arm, drives and disturbances
+    servo: ServoConfig = ServoConfig()  # the joint servos' own settings
+    buses: BusesConfig = BusesConfig()  # the control and drive buses
+    runtime: RuntimeConfig = RuntimeConfig()  # liveness timeouts and realtime scheduling
+    limits: list[Limit] = []  # what `hil check` and `hil up --check` apply to the log
     faults: list[Fault] = []  # fault injection (the fault-<kind> scenarios)
 
     @model_validator(mode="after")
@@ -391,7 +391,7 @@ def from_dict(data: object, source: str = "config") -> Config:
         if err["type"] == "extra_forbidden":
             near = _close_keys(err["loc"])
             msg = ("a known key" + (f" (did you mean {' or '.join(repr(k) for k in near)}?)" if near else "")
-                   + "; every key is in docs/architecture.md (Config), `hil scenarios --show NAME` shows them")
+                   + "; every key is in docs/config.md, `hil scenarios --show NAME` shows them")
         elif err["type"] == "value_error":
             msg = msg.removeprefix("Value error, ")
             head, sep, rest = msg.partition(": ")
@@ -449,3 +449,77 @@ def urdf_path(cfg: Config) -> Path:
     if not p.is_file():
         raise ConfigError("robot.urdf", "a path to an existing URDF file", ref)
     return p
+
+
+# ---------------------------------------------------------------------- reference
+def _field_comments() -> dict[tuple[str, str], str]:
+    """(model class, field) -> the comment on the field's line in this file: its unit and meaning."""
+    import io
+    import tokenize
+
+    out: dict[tuple[str, str], str] = {}
+    cls, field = None, None
+    for tok in tokenize.generate_tokens(io.StringIO(Path(__file__).read_text()).readline):
+        if tok.type == tokenize.NAME and tok.start[1] == 0:
+            cls = None
+        if tok.type == tokenize.NAME and tok.string == "class" and tok.start[1] == 0:
+            cls = "?"
+        elif cls == "?" and tok.type == tokenize.NAME:
+            cls = tok.string
+        elif cls and tok.type == tokenize.NAME and tok.start[1] == 4 and field is None:
+            field = (tok.start[0], tok.string)
+        elif tok.type == tokenize.COMMENT and field is not None and tok.start[0] == field[0] and cls:
+            out[(cls, field[1])] = tok.string.lstrip("# ").strip()
+        if tok.type in (tokenize.NEWLINE, tokenize.NL):
+            field = None
+    return out
+
+
+def _models_in(annotation) -> list[type[BaseModel]]:
+    import typing
+
+    out, todo = [], [annotation]
+    while todo:
+        t = todo.pop(0)
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            out.append(t)
+        else:
+            todo += list(typing.get_args(t))
+    return out
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def reference() -> str:
+    """Every config key as Markdown: its path, type, default and meaning (the schema's own field
+    comments). `hil config --reference` prints it; docs/config.md is this, generated."""
+    comments = _field_comments()
+    rows: list[str] = []
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, f in model.model_fields.items():
+            path = f"{prefix}{name}"
+            subs = [m for m in _models_in(f.annotation) if m is not model]
+            kind = getattr(f.annotation, "__name__", None) or \
+                str(f.annotation).replace("typing.", "").replace("hil.config.", "").replace("NoneType", "None")
+            if f.is_required():
+                default = "required"
+            else:
+                d = f.get_default(call_default_factory=True)
+                default = ("(below)" if isinstance(d, BaseModel) else
+                           f"{len(d)} entries" if isinstance(d, list) and d and subs else repr(d))
+            text = next((comments[(c.__name__, name)] for c in model.__mro__ if (c.__name__, name) in comments),
+                        "")  # a field a model inherits keeps its base's comment
+            rows.append(f"| `{path}` | {_cell(kind)} | {_cell(default)} | {_cell(text)} |")
+            is_list = "list[" in str(f.annotation)
+            for sub in subs:
+                walk(sub, f"{path}[]." if is_list else f"{path}.")
+
+    walk(Config, "")
+    head = ("# Config reference\n\nEvery key of a bench config (one YAML file, `hil/config.py`), generated "
+            "from the schema by `hil config --reference`. A key path with `[]` is a list's entry. Units and "
+            "meanings are the schema's own; `hil scenarios --show NAME` prints a scenario with every key "
+            "resolved.\n\n| key | type | default | meaning |\n|---|---|---|---|\n")
+    return head + "\n".join(rows) + "\n"

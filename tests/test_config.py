@@ -116,3 +116,18 @@ def test_scenarios_show_prints_the_resolved_config_and_hil_config_a_logs():
     shown = config.from_dict(yaml.safe_load(r.stdout), "shown")
     assert shown.model_dump() == config.load("paper-fig15")[0].model_dump()
     assert "K1" in r.stdout and "encoder_cpr" in r.stdout  # every key, defaults included
+
+
+def test_the_config_reference_is_generated_and_names_every_key():
+    """docs/config.md is `hil config --reference` as committed, and every key the schema has
+    (pydantic's own JSON schema, a route apart from the generator's) is in it, with a meaning."""
+    from pathlib import Path
+
+    ref = (Path(__file__).resolve().parents[1] / "docs" / "config.md").read_text()
+    assert ref == config.reference(), "docs/config.md is stale: regenerate it with `hil config --reference`"
+    schema = config.Config.model_json_schema()
+    keys = set(schema["properties"]) | {k for d in schema["$defs"].values() for k in d.get("properties", {})}
+    rows = [ln for ln in ref.splitlines() if ln.startswith("| `")]
+    named = {r.split("`")[1].rsplit(".", 1)[-1].removesuffix("[]") for r in rows}
+    assert keys <= named, keys - named
+    assert all(not r.rstrip().endswith("|  |") for r in rows), [r for r in rows if r.rstrip().endswith("|  |")]
