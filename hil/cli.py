@@ -162,7 +162,9 @@ def up(
         shown = [-PROGRESS_S]
 
         def show(s: dict) -> None:
-            line = f"cycle {s['cycle']}/{s['cycles']}  {s['rate']:.0f} cycles/s"
+            eta = (s["cycles"] - s["cycle"]) / s["rate"] if s["rate"] > 0 else None
+            line = f"cycle {s['cycle']}/{s['cycles']}  {s['rate']:.0f} cycles/s" + \
+                (f"  ETA {eta:.0f} s" if eta is not None else "")
             if "late" in s:
                 line += (f"  misses {s['late']}  stale {s['stale']}  loop latency p50 {s['lat_p50_ms']:.2f} ms "
                          f"max {s['lat_max_ms']:.2f} ms")
