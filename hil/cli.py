@@ -123,8 +123,11 @@ def up(
     data_id: Annotated[Optional[str], typer.Option(
         "--data-id", metavar="ID", help="pin the run's 16-bit E2E data ID (default: a random one per run), e.g. to "
                           "reproduce a lockstep run's frames byte for byte")] = None,
+    quiet: Annotated[bool, typer.Option("-q", "--quiet", help="only errors on stderr, and the log's path on "
+                                        "stdout: log=$(hil up -q ...)")] = False,
 ) -> None:
     """Start the whole bench, show live status, stop cleanly at the end or on Ctrl-C."""
+    say = typer.echo if not quiet else (lambda *_a, **_k: None)  # what -q keeps quiet
     try:
         from hil.kinematics import check_robot
         from hil.runtime.spec import BenchSpec
@@ -144,18 +147,18 @@ def up(
         spec = BenchSpec.build(cfg, _bus_specs(bus), lockstep=lockstep, dob=not no_dob, torque_enabled=torque,
                                rt=rt, data_id=new_data_id() if did is None else did)
         if not torque:
-            typer.echo("hil: torque disabled: the drives stay idle (a dry run); pass --enable-torque to "
+            say("hil: torque disabled: the drives stay idle (a dry run); pass --enable-torque to "
                        "arm them", err=True)
         for rb in spec.buses.values() if engine == "processes" else ():
             if rb.notice:
-                typer.echo(f"hil: {rb.notice}", err=True)
+                say(f"hil: {rb.notice}", err=True)
         if engine == "processes":
             # a bus in use is refused; real drives (--no-emulator) are expected to talk on theirs
             spec.probe(emulator=not no_emulator)
         path = _new_log_path(out, f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}{'-nodob' if no_dob else ''}")
         where = ("in-process engine" if engine == "inproc" else
                  ", ".join(rb.describe() for rb in spec.buses.values()))
-        typer.echo(f"hil: {cfg.name}: {cfg.cycles} cycles of {cfg.period_s * 1e3:g} ms, "
+        say(f"hil: {cfg.name}: {cfg.cycles} cycles of {cfg.period_s * 1e3:g} ms, "
                    f"{'lockstep' if lockstep else 'realtime'}, {where}, data ID 0x{spec.data_id:04X}",
                    err=True)
         tty = sys.stderr.isatty()
@@ -169,10 +172,10 @@ def up(
                 line += (f"  misses {s['late']}  stale {s['stale']}  loop latency p50 {s['lat_p50_ms']:.2f} ms "
                          f"max {s['lat_max_ms']:.2f} ms")
             if tty:
-                typer.echo("\r" + line.ljust(100), nl=False, err=True)
+                say("\r" + line.ljust(100), nl=False, err=True)
             elif s["cycle"] > 0 and time.monotonic() - shown[0] >= PROGRESS_S:
                 shown[0] = time.monotonic()  # piped (CI): a line when the cycles start, then every PROGRESS_S
-                typer.echo(f"hil: running: {line}", err=True)
+                say(f"hil: running: {line}", err=True)
 
         if engine == "inproc":
             from hil.runtime.inproc import InprocEngine
@@ -180,28 +183,29 @@ def up(
             res = InprocEngine(spec, path, show).run()
         else:
             res = Supervisor(spec, path, show, emulator=not no_emulator,
-                             on_started=lambda line: typer.echo(f"hil: {line}", err=True)).run()
+                             on_started=lambda line: say(f"hil: {line}", err=True)).run()
     except HilError as err:
         _fail(err)
     except KeyboardInterrupt:  # before the bench's own handlers: nothing was started
         _fail(HilError("interrupted before the bench started: no log was written"), 130)
     if tty:
-        typer.echo("", err=True)
+        say("", err=True)
     for ev in res.events:
         if ev.get("event") == "rt":
             got = ", ".join(f"{k} {v}" for k, v in ev.items() if k not in ("event", "node"))
-            typer.echo(f"hil: --rt {ev['node']}: {got}", err=True)
+            say(f"hil: --rt {ev['node']}: {got}", err=True)
     rate = res.cycles / res.wall_s if res.wall_s else 0.0
     frames = ", ".join(f"{bus} {n}" for bus, n in res.stats.get("frames", {}).items()) or "none recorded"
-    typer.echo(f"hil: {res.reason}: {res.cycles}/{res.expected_cycles} cycles in {res.wall_s:.1f} s "
-               f"({rate:.0f} cycles/s incl. start-up); frames {frames}", err=True)
+    (typer.echo if not res.ok else say)(  # a failed run says why, quiet or not
+        f"hil: {res.reason}: {res.cycles}/{res.expected_cycles} cycles in {res.wall_s:.1f} s "
+        f"({rate:.0f} cycles/s incl. start-up); frames {frames}", err=True)
     if not res.path.exists():
         typer.echo(f"hil: no log was written: the recorder had not created {res.path}", err=True)
         raise typer.Exit(max(res.exit_code, 1))
     typer.echo(str(res.path))
     code = res.exit_code
     if res.expected_stop:
-        typer.echo("hil: that stop is the one the scenario injects", err=True)
+        say("hil: that stop is the one the scenario injects", err=True)
         code = 0  # the scenario's limits (with --check) judge how the bench stopped
     if check and res.path.exists():
         code = max(code, _check_log(res.path, None, junit, to_stderr=True))  # stdout: the log path

@@ -74,3 +74,11 @@ def test_hil_config_prints_the_config_a_log_ran_with(two_runs):
     assert r.returncode == 0, r.stderr
     ran = config.from_dict(yaml.safe_load(r.stdout), "log")
     assert ran.name == "paper-fig15" and ran.duration_s == 0.3
+
+
+def test_hil_up_quiet_gives_only_the_path(tmp_path):
+    """log=$(hil up -q ...): stdout is the log's path alone, and stderr is empty on success."""
+    r = hil("up", "-q", "paper-fig15", "--engine", "inproc", "--duration", "0.05", "--out", "logs", cwd=tmp_path)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    (log,) = (tmp_path / "logs").glob("*.mcap")
+    assert r.stdout == f"{Path('logs') / log.name}\n"
