@@ -65,7 +65,8 @@ def xcorr_lag(x: np.ndarray, y: np.ndarray, max_lag: int) -> tuple[float, float,
     return lag, float(r[p]), p in (0, len(r) - 1)
 
 
-def lowband_lag(x: np.ndarray, y: np.ndarray, period: float, w_max: float, max_lag: int) -> tuple[float, float, bool]:
+def lowband_lag(x: np.ndarray, y: np.ndarray, period: float, w_max: float,
+                max_lag: int) -> tuple[float, float, bool]:
     """`xcorr_lag` of x and y with everything at and above w_max (rad/s) taken out of both
     (zero phase: their FFTs cut). Broadband noise that x and y share (the estimate's own noise,
     which a closed loop feeds back into the true disturbance a period later) then no longer
@@ -79,8 +80,8 @@ def lowband_lag(x: np.ndarray, y: np.ndarray, period: float, w_max: float, max_l
 def dob_vs_g(k_hat: np.ndarray, hat: np.ndarray, k_true: np.ndarray, true: np.ndarray, g: float | None,
              period: float) -> dict:
     """tau_dis_hat against the first-order G(s) = g / (s + g) applied to the true tau_dis: lag
-    (`lowband_lag`, below g/5; the full-band cross-correlation's beside it), 1/g, and the rms error against G(s) discretized at the log's
-    period, both as a ZOH (step invariant) and as a first-order hold (ramp invariant: exact
+    (`lowband_lag`, below g/5; the full-band cross-correlation's beside it), 1/g, and the rms
+    error against G(s) discretized at the log's period, both as a ZOH (step invariant) and as a first-order hold (ramp invariant: exact
     for a tau_dis linear within each period). Both series are put on one cycle grid (a
     missing cycle is interpolated) over the cycles they share."""
     out: dict = {}
@@ -92,9 +93,9 @@ def dob_vs_g(k_hat: np.ndarray, hat: np.ndarray, k_true: np.ndarray, true: np.nd
     xt, has_true = _on_grid(grid, k_true, true)
     exp_cycles = 1.0 / (g * period) if g else None
     if np.std(xt) > 1e-4 and np.std(yh) > 1e-4:  # above the signals' 1e-5 Nm resolution
-        # the lag: the cross-spectrum's phase slope below g/5, where G's delay is its 1/g; the
-        # full-band cross-correlation beside it, which the estimate's own noise, fed back into
-        # tau_dis through the current and the inertia error, can pull to a period of lead
+        # the lag: the cross-correlation of both below g/5, where G's delay is its 1/g; the
+        # full-band one beside it, which the estimate's own noise, fed back into tau_dis
+        # through the current and the inertia error, can pull to a period of lead
         max_lag = max(20, int(np.ceil(10 * exp_cycles))) if exp_cycles else 50
         lag, peak, at_limit = lowband_lag(xt, yh, period, (g or 700.0) / 5, max_lag)
         out["lag_ms"] = lag * period * 1e3

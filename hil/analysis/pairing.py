@@ -142,12 +142,16 @@ class CycleClock:
     def window_s(self) -> float:
         return self.win_cycles * self.period if self.cycles else WINDOW_S
 
-    def in_run(self, t: np.ndarray) -> np.ndarray:
-        """The frames of sorted `t` from the first sample to the end of the run (bring-up and
-        shut-down traffic is paced by the wall clock and has no cycle)."""
+    def run_slice(self, t: np.ndarray) -> slice:
+        """Where in sorted `t` the run is: from the first sample to the end of the run (bring-up
+        and shut-down traffic is paced by the wall clock and has no cycle)."""
         if not self.cycles:
-            return t
-        return t[np.searchsorted(t, self.t_sample[0]):np.searchsorted(t, self.t_end, side="right")]
+            return slice(None)
+        return slice(np.searchsorted(t, self.t_sample[0]), np.searchsorted(t, self.t_end, side="right"))
+
+    def in_run(self, t: np.ndarray) -> np.ndarray:
+        """The frames of sorted `t` within the run (`run_slice`)."""
+        return t[self.run_slice(t)]
 
     def windows(self, t: np.ndarray) -> np.ndarray:
         """The window of each frame of sorted `t` within the run (see `in_run`), in order, capped

@@ -110,20 +110,38 @@ def excitation(cfg: dict, j: int, names: list[str]) -> tuple[list[float], float]
     return (sorted(set(lines)), start) if lines else None
 
 
+def run_config(view) -> dict | None:
+    """The run's attached config (config.yaml), as a mapping; None without one."""
+    import yaml
+
+    from hil.logfile import CONFIG_YAML
+
+    raw = view.log.attachments.get(CONFIG_YAML)
+    return (yaml.safe_load(raw) or {}) if raw is not None else None
+
+
+def theory(cfg: dict, j: int, w: np.ndarray, period: float, dob: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Joint j's (q_cmd - q) / tau_dis at w: the sampled loop's (`discrete_response`) and eq.
+    (17)'s, with the gains, g, J_n, substeps and PLL bandwidth of the run's config `cfg`."""
+    ctl, emu = cfg.get("control") or {}, cfg.get("emulator") or {}
+    jc = (cfg.get("joints") or [{}] * (j + 1))[j]
+    J_n, g = float(jc["J_n"]), float(jc.get("g", 700.0))
+    K1, K2 = float(ctl.get("K1", 90.0)), float(ctl.get("K2", 2000.0))
+    disc = np.array([discrete_response(float(x), J_n, g, K1, K2, period, int(emu.get("substeps", 4)),
+                                       float(emu.get("pll_bandwidth", 2000.0)), dob) for x in w])
+    return disc, eq17_response(w, J_n, g, K1, K2, dob)
+
+
 def sensitivity_figures(view) -> dict | None:
     """`sensitivity.<joint>`: per excited frequency, w_rad_s, measured_db, theory_discrete_db,
     theory_eq17_db and error_db (measured - discrete); None for a run without sine or
     multisine excitation, or without ground truth."""
-    import yaml
-
     from hil.analysis.deviation import joint_series
     from hil.analysis.pairing import paired_cycles
-    from hil.logfile import CONFIG_YAML
 
-    if CONFIG_YAML not in view.log.attachments:
+    cfg = run_config(view)
+    if cfg is None:
         return None
-    cfg = yaml.safe_load(view.log.attachments[CONFIG_YAML]) or {}
-    ctl, emu = cfg.get("control") or {}, cfg.get("emulator") or {}
     T, dob = view.period, view.meta.get("dob", "true") == "true"
     out = {}
     for j, name in enumerate(view.joints):
@@ -142,15 +160,10 @@ def sensitivity_figures(view) -> dict | None:
         e = (qc - q)[ie][win]
         tau = truth[1]["TauDis"][it][win]
         ratio = line_amplitudes(t[win], e, w) / line_amplitudes(t[win], tau, w)
-        jc = (cfg.get("joints") or [{}] * (j + 1))[j]
-        J_n, g = float(jc["J_n"]), float(jc.get("g", 700.0))
-        K1, K2 = float(ctl.get("K1", 90.0)), float(ctl.get("K2", 2000.0))
-        eq17 = eq17_response(w, J_n, g, K1, K2, dob)
+        disc, eq17 = theory(cfg, j, w, T, dob)
         rows = []
-        for wi, r, th17 in zip(w, ratio, eq17):
-            disc = discrete_response(wi, J_n, g, K1, K2, T, int(emu.get("substeps", 4)),
-                                     float(emu.get("pll_bandwidth", 2000.0)), dob)
-            m_db, d_db = 20 * math.log10(abs(r)), 20 * math.log10(abs(disc))
+        for wi, r, d, th17 in zip(w, ratio, disc, eq17):
+            m_db, d_db = 20 * math.log10(abs(r)), 20 * math.log10(abs(d))
             rows.append({"w_rad_s": float(wi), "measured_db": m_db, "theory_discrete_db": d_db,
                          "theory_eq17_db": 20 * math.log10(abs(th17)), "error_db": m_db - d_db})
         out[name] = rows

@@ -70,10 +70,7 @@ def cycle_time_check(view, per_msg: dict[str, dict]) -> int:
             if lockstep and bus == "control" and m.name.startswith("NodeStatus") and d is not None:
                 # a node's heartbeat every 10th of its own cycles: judged on the cycle it carries, not
                 # on where lockstep's order puts it among the samples
-                ft = d[0].t
-                run = (slice(np.searchsorted(ft, clock.t_sample[0]), np.searchsorted(ft, clock.t_end, side="right"))
-                       if clock.cycles else slice(None))  # the frames `in_run` keeps
-                k = np.asarray(d[1]["Cycle"], np.int64)[run]
+                k = np.asarray(d[1]["Cycle"], np.int64)[clock.run_slice(d[0].t)]
             elif lockstep and bus == "control" and has_counter and not m.name.startswith("NodeStatus"):
                 k = d[1].cycle if d is not None else np.array([], np.int64)
             v = cycle_time_violations(t, m.cycle_time, lockstep, clock.t_sample, view.period, k)

@@ -144,7 +144,7 @@ class Plant:
         braked = len(free) < self.n
         simple_q = m.nq == m.nv  # revolute/prismatic only: q integrates as a vector
         external = self.cfg.emulator.contact is not None or self.dist.any_torque or self.dist.any_force
-        noise = self._noise_rng
+        noise, no_noise = self._noise_rng, [0.0] * self.n
         joints = list(zip(self._torque_base(cmd).tolist(), self.ripple.tolist(), self._ripple_k.tolist(),
                           self.ripple_phase.tolist(), self.visc.tolist(), self.coul.tolist(),
                           (1.0 / self.v_eps).tolist()))
@@ -182,7 +182,7 @@ class Plant:
                 self.q = pin.integrate(m, self.q, self.v * dt)
                 q = self.q.tolist()
             self.t += dt
-            counts_noise = (noise.normal(0.0, self.enc_noise) if noise is not None else [0.0] * self.n)
+            counts_noise = noise.normal(0.0, self.enc_noise) if noise is not None else no_noise
             for i, ((ck, off, cpr), qi, cn) in enumerate(zip(enc, q, counts_noise)):  # the drive's PLL
                 pll_pos[i] += dt * pll_vel[i]
                 err = (math.floor(qi * ck + off + cn) - off) / cpr - pll_pos[i]  # as encoder_rev(), noisy

@@ -346,7 +346,7 @@ class Supervisor:
                         self._wait_emulator_done()
                     break
                 if not self.spec.lockstep and (
-                        any(e.get("node") == "emulator" and e.get("event") == "done" for e in self.events)
+                        self._emulator_done()
                         or (not self.emulator and all(p.popen.poll() == 0 for p in self._role("servo")))):
                     # realtime: the plant's clock ends the run (or, with real drives, the servos'
                     # count of samples); the controller, which follows them, is then stopped
@@ -363,13 +363,16 @@ class Supervisor:
             for s, h in old.items():
                 signal.signal(s, h)
 
+    def _emulator_done(self) -> bool:
+        """The emulator has run its last period (its `done` event)."""
+        return any(e.get("node") == "emulator" and e.get("event") == "done" for e in self.events)
+
     def _wait_emulator_done(self) -> None:
         """The servos and the controller are through their last cycle: the emulator still steps
         the plant over it and sends its ground truth (its `done` event) before it is stopped,
         so a log holds the run's last period, however loaded the machine."""
         deadline = time.monotonic() + self.spec.cfg.runtime.lockstep_timeout_s
-        while time.monotonic() < deadline and not any(
-                e.get("node") == "emulator" and e.get("event") == "done" for e in self.events):
+        while time.monotonic() < deadline and not self._emulator_done():
             self._pump(0.01)
             if self._check() or self._stop_requested:
                 return
@@ -435,8 +438,9 @@ class Supervisor:
 
 def startup_phases(t_spawn: float, ready: dict) -> dict:
     """A node's start-up, from its `ready` event (monotonic times, one clock for all processes):
-    spawn (fork, exec, interpreter, the CLI), imports (the role's modules, config, DBCs), bus
-    open (the node's configure: buses subscribed, models built)."""
+    spawn (`hil up`: the fork; `hil node`: exec, interpreter, the CLI), imports (the role's
+    modules; `hil node` also the config and DBCs), bus open (the node's configure: buses
+    subscribed, models built)."""
     t0, t1, t2 = ready.get("t_started"), ready.get("t_created"), ready.get("t_ready")
     if None in (t0, t1, t2):
         return {}

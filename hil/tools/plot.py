@@ -513,18 +513,14 @@ def fig_sensitivity(rd: RunData):
     """Fig. 8's |G| and |1 - G| for each joint's g, and per joint the measured disturbance
     sensitivity (q_cmd - q) / tau_dis at the excited lines on the sampled loop's theory and on
     eq. (17) as printed (`hil.analysis.sensitivity`)."""
-    import yaml
-
-    from hil.analysis.sensitivity import discrete_response, eq17_response, sensitivity_figures
+    from hil.analysis.sensitivity import run_config, sensitivity_figures, theory
 
     what = "sensitivity Bode plot (eq. 17, Fig. 8)"
     rd.need_db("control", what)
     sens = sensitivity_figures(rd)
     if not sens:
         raise _Skip(f"{what}: no sine or multisine disturbance with ground truth in this run")
-    cfg = yaml.safe_load(rd.log.attachments[CONFIG_YAML]) or {}
-    ctl, emu = cfg.get("control") or {}, cfg.get("emulator") or {}
-    K1, K2 = float(ctl.get("K1", 90.0)), float(ctl.get("K2", 2000.0))
+    cfg = run_config(rd)
     dob = rd.meta.get("dob", "true") == "true"
     w = np.logspace(0, np.log10(0.9 * np.pi / rd.period), 300)
     names = list(sens)
@@ -544,15 +540,10 @@ def fig_sensitivity(rd: RunData):
     ax.legend(fontsize=7, ncol=2, loc="lower left")
     _style(ax)
     for cell, name in zip(bottom.subfigures(1, len(names), squeeze=False)[0], names):
-        j = rd.joints.index(name)
-        jc = (cfg.get("joints") or [{}] * len(rd.joints))[j]
-        J_n, g = float(jc.get("J_n", 1.0)), float(jc.get("g", 700.0))
-        disc = [discrete_response(x, J_n, g, K1, K2, rd.period, int(emu.get("substeps", 4)),
-                                  float(emu.get("pll_bandwidth", 2000.0)), dob) for x in w]
+        disc, eq17 = theory(cfg, rd.joints.index(name), w, rd.period, dob)
         a = cell.subplots()
         a.semilogx(w, 20 * np.log10(np.abs(disc)), color="tab:blue", lw=1.3, label="sampled loop (theory)")
-        a.semilogx(w, 20 * np.log10(np.abs(eq17_response(w, J_n, g, K1, K2, dob))), color="0.4", lw=1.0, ls="--",
-                   label="eq. (17) as printed")
+        a.semilogx(w, 20 * np.log10(np.abs(eq17)), color="0.4", lw=1.0, ls="--", label="eq. (17) as printed")
         rows = sens[name]
         err = max(abs(r["error_db"]) for r in rows)
         a.semilogx([r["w_rad_s"] for r in rows], [r["measured_db"] for r in rows], "o", color="tab:red", ms=4,
