@@ -30,7 +30,7 @@ typer.core.TyperArgument.display_type_rich = lambda self, ctx: None
 
 BusOpt = Annotated[Optional[list[str]], typer.Option(
     "--bus", metavar="SPEC",
-    help="udp | socketcan | auto | INTERFACE[:CHANNEL] for both buses, or control=SPEC / drive=SPEC")]
+    help="udp | socketcan | auto | INTERFACE[:CHANNEL] for every bus, or BUS=SPEC for one (control, drive, drive<N>)")]
 LockOpt = Annotated[bool, typer.Option("--lockstep", help="deterministic, as fast as the CPUs allow")]
 DurOpt = Annotated[Optional[float], typer.Option("--duration", metavar="SECONDS",
                                                  help="run length in seconds (default: the scenario's)")]
@@ -65,11 +65,9 @@ def _bus_specs(values: list[str] | None) -> dict[str, str]:
     for v in values or []:
         name, eq, spec = v.partition("=")
         if eq:
-            if name not in ("control", "drive"):
-                raise HilError(f"--bus {v}: expected control=SPEC or drive=SPEC")
-            out[name] = spec
+            out[name] = spec  # the config's bus names: BenchSpec.build checks them
         else:
-            out["control"] = out["drive"] = v
+            out["*"] = v  # every bus
     return out
 
 

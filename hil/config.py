@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal, Union, get_args, get_origin
@@ -46,6 +47,7 @@ class PlantJoint(_Strict):
 class JointConfig(_Strict):
     name: str  # the URDF joint's name
     node_id: int = Field(ge=0, le=63)  # its drive's CAN node id (ODrive axis0.config.can.node_id)
+    bus: str = "drive"  # the drive bus its drive is on: drive or a drive<N> of `buses`
     gear_ratio: Pos = 100.0  # motor turns per joint turn
     direction: Literal[1, -1] = 1  # 1 or -1: the motor's sense against the joint's
     J_n: Pos  # kg m^2 nominal inertia, joint side (eq. 2)
@@ -223,9 +225,38 @@ class BusConfig(_Strict):
     udp_port: int = Field(ge=1024, le=65535)  # the udp backend's port
 
 
+DRIVE_BUS = re.compile(r"drive\d*")  # the drive buses' names: drive, drive1, drive2, ...
+
+
 class BusesConfig(_Strict):
+    """The control bus and one or more drive buses. A drive bus beyond `drive` is a key named
+    drive<N> with a BusConfig of its own; each joint names the drive bus its drive is on
+    (`joints[].bus`)."""
+
+    model_config = ConfigDict(extra="allow")
+    __pydantic_extra__: dict[str, BusConfig]
     control: BusConfig = BusConfig(channel="vcan0", data_bitrate=5_000_000, udp_port=43120)  # CAN FD: the control frames
     drive: BusConfig = BusConfig(channel="vcan1", udp_port=43121)  # classic CAN: ODrive CANSimple
+
+    @model_validator(mode="after")
+    def _names(self) -> "BusesConfig":
+        for name in self.__pydantic_extra__ or {}:
+            if not DRIVE_BUS.fullmatch(name):
+                raise ValueError(f"buses.{name}: a known key (control, drive) or a drive bus named drive<N>")
+        seen: dict[tuple, str] = {}
+        for name, b in self.all().items():
+            for what, key in (("channel", b.channel), ("udp_port", b.udp_port)):
+                if (what, key) in seen:
+                    raise ValueError(f"buses.{name}.{what}: one of its own ({key} is {seen[what, key]}'s)")
+                seen[what, key] = name
+        return self
+
+    def all(self) -> dict[str, BusConfig]:
+        """Every bus by name: control, drive, then the further drive buses in the file's order."""
+        return {"control": self.control, "drive": self.drive, **(self.__pydantic_extra__ or {})}
+
+    def drives(self) -> list[str]:
+        return [n for n in self.all() if n != "control"]
 
 
 class Limit(_Strict):
@@ -306,6 +337,12 @@ class Config(_Strict):
         ids = [j.node_id for j in self.joints]
         if len(set(ids)) != n:
             raise ValueError("joints: node_id values must be unique")
+        drives = self.buses.drives()
+        for i, j in enumerate(self.joints):
+            if j.bus not in drives:
+                raise ValueError(f"joints[{i}].bus: one of the drive buses {', '.join(drives)}, got {j.bus!r}")
+        if idle := [b for b in drives if b != "drive" and all(j.bus != b for j in self.joints)]:
+            raise ValueError(f"buses.{idle[0]}: no joint is on it (joints[].bus)")
         for i, d in enumerate(self.emulator.disturbances):
             if d.joint not in names and not (isinstance(d.joint, int) and 0 <= d.joint < n):
                 raise ValueError(f"emulator.disturbances[{i}].joint: a joint index 0..{n - 1} or one of "
@@ -528,6 +565,8 @@ def reference() -> str:
             is_list = "list[" in str(f.annotation)
             for sub in subs:
                 walk(sub, f"{path}[]." if is_list else f"{path}.")
+        if model is BusesConfig:  # its further keys: drive<N>, each a BusConfig as `drive` is
+            rows.append(f"| `{prefix}drive<N>` | BusConfig | none | {_cell(' '.join(BusesConfig.__doc__.split('. ')[1].split()))} |")
 
     walk(Config, "")
     head = ("# Config reference\n\nEvery key of a bench config (one YAML file, `hil/config.py`), generated "

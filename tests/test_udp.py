@@ -147,13 +147,13 @@ for x in (a, b, c):
 def test_udp_spec_takes_group_and_port():
     from hil.config import BusConfig
     from hil.errors import BusError
-    from hil.transport.bus import UDP_GROUP, resolve, spec_of
+    from hil.transport.bus import resolve, spec_of, udp_group
 
     cfg = BusConfig(channel="vcan0", udp_port=43120, data_bitrate=5_000_000)
     rb = resolve("control", cfg, "udp:239.74.163.60:45010")
     assert (rb.channel, rb.port, spec_of(rb)) == ("239.74.163.60", 45010, "udp:239.74.163.60:45010")
     assert (resolve("control", cfg, "udp:239.74.163.60").port, resolve("control", cfg, "udp").port) == (43120, 43120)
-    assert resolve("control", cfg, "udp::45011").channel == UDP_GROUP["control"]
+    assert resolve("control", cfg, "udp::45011").channel == udp_group("control")
     assert resolve("control", cfg, spec_of(rb)) == rb  # what `hil up` hands its nodes selects the same bus
     for bad in ("udp:239.74.163.60:80", "udp:239.74.163.60:x"):
         with pytest.raises(BusError, match="udp:GROUP:PORT"):

@@ -33,7 +33,7 @@ def _sent_by(view, node: str, nodes: list[int]) -> list[tuple[str, str]]:
     if node == "controller":
         return [("control", f"{view.reference}_J{j}") for j in range(len(nodes))] + [("control", "NodeStatus_0")]
     if node == "emulator":
-        return [("drive", f"Axis{n}_Get_Encoder_Estimates") for n in nodes]
+        return [(view.drive_bus_of(n), f"Axis{n}_Get_Encoder_Estimates") for n in nodes]
     return []
 
 
@@ -54,7 +54,7 @@ def _drive_errors(view, nodes: list[int], names: list[str]) -> dict:
     out = {}
     margin = int(2 * view.period * 1e9)
     for name, node in zip(names, nodes):
-        hb = view.decoded("drive", f"Axis{node}_Heartbeat")
+        hb = view.decoded(view.drive_bus_of(node), f"Axis{node}_Heartbeat")
         if hb is None:
             continue
         fr, sig = hb
@@ -64,7 +64,7 @@ def _drive_errors(view, nodes: list[int], names: list[str]) -> dict:
         i = int(np.argmax(err != 0))
         t_err = int(fr.t[i])
         idle = (np.asarray(sig["Axis_State"]) == AxisState.IDLE) & (fr.t >= t_err)
-        tq = view.decoded("drive", f"Axis{node}_Set_Input_Torque")
+        tq = view.decoded(view.drive_bus_of(node), f"Axis{node}_Set_Input_Torque")
         after = 0
         if tq is not None:
             tfr, tsig = tq
@@ -93,7 +93,7 @@ def _stop_figures(view, nodes: list[int], names: list[str]) -> dict | None:
     out["detect_ms"] = round((t_detect - onset) / 1e6, 3)
     safe = {}
     for name, node in zip(names, nodes):
-        hb = view.decoded("drive", f"Axis{node}_Heartbeat")
+        hb = view.decoded(view.drive_bus_of(node), f"Axis{node}_Heartbeat")
         t_safe = None
         if hb is not None:
             fr, sig = hb

@@ -16,7 +16,7 @@ from hil.analysis.sensitivity import sensitivity_figures, sensitivity_fit
 from hil.analysis.servo import servo_figures
 from hil.analysis.timing import cycle_time_check, timing_figures
 from hil.analysis.view import LogView
-from hil.logfile import BUS_DBC, RUN_JSON_KEYS, Log, load
+from hil.logfile import RUN_JSON_KEYS, Log, load
 from hil.logfile.model import channels_text
 
 
@@ -77,9 +77,8 @@ def read_warnings(view: LogView) -> list[str]:
                         f"{channels_text(d.channels)}: its frames are not in the figures")
     for topic, n in log.unparsed.items():
         warnings.append(f"{n} messages on {topic} do not parse: skipped")
-    for bus in BUS_DBC:
-        if bus in view.why_no_db:
-            warnings.append(f"{view.why_no_db[bus]}: {bus} frames are counted but not decoded")
+    for bus, why in view.why_no_db.items():
+        warnings.append(f"{why}: {bus} frames are counted but not decoded")
     return warnings
 
 

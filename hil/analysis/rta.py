@@ -71,7 +71,6 @@ import math
 from dataclasses import dataclass
 from fractions import Fraction
 
-from hil.analysis.busload import fd_wire_length
 from hil.protocol.counters import STATUS_EVERY_CYCLES  # controller and servo NodeStatus
 
 BASIS = "Davis et al. 2007 revised RTA, worst-case stuffing"
@@ -160,6 +159,8 @@ def worst_case_bits(n_bytes: int, extended: bool = False, fd: bool = False, brs:
         s = min(n_bytes, 8)
         g = 54 if extended else 34
         return g + 8 * s + 13 + (g + 8 * s - 1) // 4, 0
+    from hil.analysis.busload import fd_wire_length  # here: busload's numpy is no part of `hil up`
+
     n = fd_wire_length(n_bytes)
     a = 36 if extended else 17
     dyn = a + 5 + 8 * n
@@ -341,17 +342,19 @@ def bench_frame_sets(dbs: dict, rates: dict[str, tuple[int, int | None]], *, per
                      reference: str = "AccRef", joint_space: bool = True, task_path: bool = False,
                      n_joints: int | None = None) -> dict[str, BusSet]:
     """Each bus's set (`dbs`: bus -> resolved cantools database; `rates`: bus -> (bitrate,
-    data_bitrate)). The drive bus gets `extra_blocking_s` = its longest DBC frame: a CANSimple
-    command or request may be on the wire at any time; the control bus carries nothing else."""
+    data_bitrate)). Every bus but the control bus is a drive bus; each gets `extra_blocking_s` =
+    its longest DBC frame: a CANSimple command or request may be on the wire at any time. The
+    control bus carries nothing else."""
     out = {}
-    if dbs.get("control") is not None:
-        br, dr = rates.get("control", (1_000_000, None))
-        out["control"] = BusSet(control_frames(dbs["control"], period_s, reference=reference, joint_space=joint_space,
-                                               task_path=task_path, n_joints=n_joints), br, dr)
-    if dbs.get("drive") is not None:
-        br, dr = rates.get("drive", (1_000_000, None))
-        out["drive"] = BusSet(drive_frames(dbs["drive"], period_s, heartbeat_period_s), br, dr,
-                              _largest_frame(dbs["drive"], br, dr))
+    for bus, db in dbs.items():
+        if db is None:
+            continue
+        br, dr = rates.get(bus, (1_000_000, None))
+        if bus == "control":
+            out[bus] = BusSet(control_frames(db, period_s, reference=reference, joint_space=joint_space,
+                                             task_path=task_path, n_joints=n_joints), br, dr)
+        else:
+            out[bus] = BusSet(drive_frames(db, period_s, heartbeat_period_s), br, dr, _largest_frame(db, br, dr))
     return out
 
 
@@ -361,7 +364,7 @@ def frames_from_spec(spec) -> dict[str, BusSet]:
 
     cfg = spec.cfg
     rates = {name: (b.bitrate, b.data_bitrate) for name, b in spec.buses.items()}
-    return bench_frame_sets({"control": spec.control.db, "drive": spec.drive.db}, rates, period_s=cfg.period_s,
+    return bench_frame_sets({bus: c.db for bus, c in spec.codecs.items()}, rates, period_s=cfg.period_s,
                             heartbeat_period_s=cfg.emulator.heartbeat_period_s,
                             reference="TorqueRef" if cfg.control.law in TORQUE_LAWS else "AccRef",
                             joint_space=cfg.control.space == "joint",

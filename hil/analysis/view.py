@@ -12,7 +12,7 @@ import numpy as np
 from hil.analysis.decode import Signals, decode_all, group_slot, slot_signals
 from hil.analysis.integrity import crc_ok
 from hil.analysis.pairing import CycleClock
-from hil.logfile import BUS_DBC, Frames, Log, data_id_of, is_lockstep, is_realtime, reference_message
+from hil.logfile import Frames, bus_dbc, log_buses, Log, data_id_of, is_lockstep, is_realtime, reference_message
 
 
 class LogView:
@@ -22,7 +22,8 @@ class LogView:
         self.log = log
         self.dbs: dict = {}
         self.why_no_db: dict[str, str] = {}  # bus -> why its DBC is not there
-        for bus, att in BUS_DBC.items():
+        for bus in log_buses(log.meta):
+            att = bus_dbc(bus)
             raw = log.attachments.get(att)
             if raw is None:
                 self.why_no_db[bus] = f"no {att} attachment"
@@ -169,10 +170,20 @@ class LogView:
         """The sample instant of every cycle (ns): the first axis's encoder estimates on the drive
         bus (the emulator sends one per axis per cycle, as a drive does; this works without the
         emulator). Empty without them."""
-        db = self.dbs.get("drive")
-        encs = sorted(m.frame_id for m in db.messages if m.name.endswith("Get_Encoder_Estimates")) if db else []
-        enc = self.frames("drive", encs[0]) if encs else None
+        encs = sorted((m.frame_id, bus) for bus in self.drive_buses for m in self.dbs[bus].messages
+                      if m.name.endswith("Get_Encoder_Estimates"))
+        enc = self.frames(encs[0][1], encs[0][0]) if encs else None
         return enc.t if enc is not None else np.array([], dtype=np.int64)
+
+    @property
+    def drive_buses(self) -> list[str]:
+        """The drive buses whose DBC the log has: every bus but the control bus."""
+        return [b for b in self.dbs if b != "control"]
+
+    def drive_bus_of(self, node: int) -> str:
+        """The drive bus axis `node` is on (whose DBC has its frames); "drive" if none has."""
+        name = f"Axis{node}_Heartbeat"
+        return next((b for b in self.drive_buses if any(m.name == name for m in self.dbs[b].messages)), "drive")
 
     @property
     def clock(self) -> CycleClock:

@@ -67,15 +67,16 @@ class EmulatorCore(Outbox):
             heartbeat_rate_ms=round(1e3 * cfg.emulator.heartbeat_period_s), encoder_rate_ms=round(1e3 * cfg.period_s)))
             for j, lim in zip(cfg.joints, self.plant.tau_lim_motor.tolist())]
         self.by_node = {a.node_id: a for a in self.axes}
+        self.bus_of = {j.node_id: j.bus for j in cfg.joints}  # each axis's drive bus
         self.rec_id = self.cc.message(f"NodeStatus_{NODE_RECORDER}").frame_id
         # its axes' commands, and RTR requests on the IDs of what it sends only when asked; the
         # IDs it streams (encoder estimates, heartbeats) only where a client may request them
         # too (`free_run`): a socket gets its own frames back, and the kernel filter drops them
         streamed = {"Get_Encoder_Estimates", "Heartbeat"}
-        self.subscriptions = {
-            "drive": [m.frame_id for m in dc.db.messages if (lay := dc.lookup(m.frame_id)).index in self.by_node
-                      and (free_run or lay.base not in streamed)],
-            "control": [self.rec_id]}
+        self.subscriptions = {bus: [m.frame_id for m in dc.db.messages if self.bus_of.get(
+            (lay := dc.lookup(m.frame_id)).index) == bus and (free_run or lay.base not in streamed)]
+            for bus in spec.drive_buses if bus in self.bus_of.values()}
+        self.subscriptions["control"] = [self.rec_id]
         self.lockstep = spec.lockstep
         self.n = 2 ** 62 if forever else cfg.cycles  # forever: stand-alone, until stopped
         self.hb_cycles = max(1, round(cfg.emulator.heartbeat_period_s / cfg.period_s))
@@ -89,7 +90,7 @@ class EmulatorCore(Outbox):
         self.t_start: float | None = None
         self.t_wait = 0.0
         self.truth: tuple[int, Sample, int] | None = None  # ground truth of the last period
-        self.latched: list[can.Message] = []  # lockstep: commands held for the next period
+        self.latched: list[tuple[str, can.Message]] = []  # lockstep: (bus, command) held for the next period
         self.pending: set[int] = set()  # axes in torque control whose torque for this cycle is not in
         self.recorder_cycle: int | None = None
         self.flow_window: int | None = None  # lockstep: cycles the recorder may trail (None: unbounded)
@@ -123,19 +124,19 @@ class EmulatorCore(Outbox):
             return
         lay = self.dc.lookup(msg.arbitration_id)
         axis = self.by_node.get(lay.index) if lay is not None else None
-        if axis is None:
+        if axis is None or self.bus_of[axis.node_id] != bus:
             return
         # realtime: the drive takes the frame when it arrived (the watchdog is fed then); lockstep:
         # at the next period, on the plant's time
         t = None if self.lockstep else msg.timestamp
         req = self.dc.request_of(msg.arbitration_id, msg.data, msg.is_remote_frame)
         if req is not None:  # an RTR: answered at once, from the emulated state
-            self.emit("drive", self.dc.answer(axis.node_id, req.base, axis.request(req.base, t)))
+            self.emit(self.bus_of[axis.node_id], self.dc.answer(axis.node_id, req.base, axis.request(req.base, t)))
             return
         if lay.base in self.dc.drive_tx:
             return  # another drive's frame on our ID (a misconfigured bus): not a command
         if self.lockstep and self.sampled and axis.torque_seen:
-            self.latched.append(msg)  # this period's setpoint is latched
+            self.latched.append((bus, msg))  # this period's setpoint is latched
             return
         if len(msg.data) > CAN_CLASSIC_MAX:
             self.oversized += 1  # no classic CAN controller receives it: nothing to feed or apply
@@ -149,7 +150,7 @@ class EmulatorCore(Outbox):
             # read late (the runner fell behind): it came after the period's cutoff, so it acts
             # from the next period, as it would have had it been read when it came
             axis.feed(t)
-            self.latched.append(msg)
+            self.latched.append((bus, msg))
             return
         changed = axis.handle(command_of(lay.base, sig), t)
         if axis.torque_seen or not axis.torque_enabled:
@@ -162,7 +163,7 @@ class EmulatorCore(Outbox):
         self.events.append(("axis_state", {"axis": axis.node_id, "state": int(axis.state), "error": axis.error}))
 
     def _heartbeat(self, axis: Axis) -> None:
-        self.emit("drive", self.dc.heartbeat(axis.node_id, axis.error, axis.state))
+        self.emit(self.bus_of[axis.node_id], self.dc.heartbeat(axis.node_id, axis.error, axis.state))
 
     # ---------------------------------------------------------------- the cycle
     def sample(self) -> Sample:
@@ -185,7 +186,7 @@ class EmulatorCore(Outbox):
             pos, vel = float(s.pos_rev[j]), float(s.vel_rev_s[j])
             if self.stuck:
                 pos, vel = self._stuck(j, k, pos, vel)
-            self.emit("drive", dc.encoder_estimates(axis.node_id, pos, vel))
+            self.emit(self.bus_of[axis.node_id], dc.encoder_estimates(axis.node_id, pos, vel))
         if k % self.hb_cycles == 0:
             for a in self.axes:
                 self._heartbeat(a)
@@ -241,8 +242,8 @@ class EmulatorCore(Outbox):
 
     def _apply_latched(self) -> None:
         latched, self.latched = self.latched, []
-        for msg in latched:
-            self.on_frame("drive", msg)
+        for bus, msg in latched:
+            self.on_frame(bus, msg)
 
     def _integrate(self) -> int:
         """One period: each armed drive's controller (torque, velocity or position control) on

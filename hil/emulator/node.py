@@ -1,4 +1,5 @@
-"""The emulator process: `EmulatorCore` on two real buses. It owns the bench's clock.
+"""The emulator process: `EmulatorCore` on the control bus and every drive bus. It owns the
+bench's clock.
 
 Lockstep: the core's `poll` runs the cycles as the torques come in; the runner adds flow
 control, so the emulator never runs more than RECORDER_WINDOW cycles ahead of the
@@ -16,7 +17,7 @@ from __future__ import annotations
 import time
 
 from hil.emulator.core import EmulatorCore
-from hil.runtime.lifecycle import Node, drain
+from hil.runtime.lifecycle import Node, drain, drain_all, recv_any
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
@@ -44,6 +45,7 @@ class EmulatorNode(Node):
         self.plan.gate_inbox(self.core, self.clock.now)
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
         self._buses += list(self.bus.values())
+        self.drives = {name: b for name, b in self.bus.items() if name != "control"}  # its axes' buses
         self.send_now(self.core, self.bus, self.plan)  # each axis's estimate out as it is made
 
     def _flush(self) -> None:
@@ -58,11 +60,17 @@ class EmulatorNode(Node):
         msg.timestamp = min(t, now) if t > now - STAMP_WINDOW_S else now
         self.core.on_frame(bus, msg)
 
-    def _feed_drive(self, msg) -> None:
-        self._take("drive", msg)
-
     def _feed_control(self, msg) -> None:
         self._take("control", msg)
+
+    def _drain_drives(self) -> None:
+        drain_all(self.drives, self._take)
+
+    def _recv_drive(self, timeout: float) -> None:
+        """Wait up to `timeout` for a frame on any drive bus, and hand it over."""
+        got = recv_any(self.drives, timeout)
+        if got is not None:
+            self._take(*got)
 
     def activate(self) -> None:
         """Brakes on until every axis is in closed-loop torque control."""
@@ -70,13 +78,11 @@ class EmulatorNode(Node):
         while not self.stop:
             now = self.clock.now()
             if core.behind(now):  # its timeout is due: first what came meanwhile
-                drain(self.bus["drive"], self._feed_drive)
+                self._drain_drives()
             if core.bring_up(now):
                 break
             self._flush()
-            msg = self.bus["drive"].recv(timeout=0.005)
-            if msg is not None:
-                self._feed_drive(msg)
+            self._recv_drive(0.005)
             self._flush()
             self.status.beat(**core.status())
         self._flush()
@@ -92,30 +98,28 @@ class EmulatorNode(Node):
         # stopped: what is already on the bus (the servos' IDLE at their stop, maybe unread while
         # lockstep waited for the recorder) and what was latched for the next period act now,
         # and are answered, as a drive acts on each command it received
-        drain(self.bus["drive"], self._feed_drive)
+        self._drain_drives()
         self.core.stop()
         self._flush()
 
     def _serve_idle(self) -> None:
         core = self.core
         while not self.stop:
-            msg = self.bus["drive"].recv(timeout=0.01)
-            if msg is not None:
-                self._feed_drive(msg)
+            self._recv_drive(0.01)
             core.serve(self.clock.now())
             self._flush()
             self.status.beat(**core.status())
 
     def _run_lockstep(self) -> None:
         core = self.core
-        drive, control = self.bus["drive"], self.bus["control"]
+        control = self.bus["control"]
         while not self.stop and not core.finished:
             now = self.clock.now()
             if core.behind(now):  # a timeout is due: first what came meanwhile (it may have stalled)
                 if core.waiting_recorder:
                     drain(control, self._feed_control)
                 else:
-                    drain(drive, self._feed_drive)
+                    self._drain_drives()
             core.poll(now)
             self._flush()
             if core.finished:
@@ -123,15 +127,16 @@ class EmulatorNode(Node):
             if core.at_checkpoint:
                 drain(control, self._feed_control)
                 continue
-            bus = control if core.waiting_recorder else drive
-            msg = bus.recv(timeout=POLL_S)
-            if msg is not None:
-                self._take("control" if bus is control else "drive", msg)
+            if core.waiting_recorder:
+                msg = control.recv(timeout=POLL_S)
+                if msg is not None:
+                    self._feed_control(msg)
+            else:
+                self._recv_drive(POLL_S)
             self.status.beat(**core.status())
 
     def _run_realtime(self) -> None:
         core, cfg = self.core, self.cfg
-        drive = self.bus["drive"]
         busy = cfg.runtime.busy_wait_s
         now = self.clock.now()
         core.start(now)
@@ -161,16 +166,14 @@ class EmulatorNode(Node):
             self.clock.sleep_until(core.next_wakeup())
             core.poll(self.clock.now())  # the truth of k-1
             self._flush()  # at mid-period, once the servos are done: not near the next deadline
-            drain(drive, self._feed_drive)
+            self._drain_drives()
             while core.sampled:  # the missing torques, until the core steps the plant
                 now = self.clock.now()
                 if core.behind(now):  # late: first every frame that came by now, stall or not
-                    drain(drive, self._feed_drive)
+                    self._drain_drives()
                 core.poll(now)
                 if core.sampled:
-                    msg = drive.recv(timeout=core.next_wakeup() - now)
-                    if msg is not None:
-                        self._feed_drive(msg)
+                    self._recv_drive(core.next_wakeup() - now)
             self._flush()
             self.status.beat(**core.status())
         if not core.finished:

@@ -5,7 +5,6 @@ benchmarks read logs with."""
 
 from hil.logfile.model import DamagedChunk, Frames, Log
 from hil.logfile.names import (
-                               BUS_DBC,
                                CONFIG_YAML,
                                CONTROL_DBC,
                                DATA_ID,
@@ -17,16 +16,18 @@ from hil.logfile.names import (
                                RUN_JSON_KEYS,
                                RUN_METADATA,
                                STATS_METADATA,
+                               bus_dbc,
                                data_id_of,
                                is_lockstep,
                                is_realtime,
+                               log_buses,
                                reference_message,
 )
 from hil.logfile.packed import PACKED_BATCH, PACKED_ENCODING, PACKED_LAYOUT, PackedBatch, frames_from_packed
 from hil.logfile.reader import check_file, frames_in_order, load
 
-__all__ = ["BUS_DBC", "CONFIG_YAML", "CONTROL_DBC", "DATA_ID", "DRIVE_DBC", "EVENTS_TOPIC", "LOCKSTEP",
+__all__ = ["CONFIG_YAML", "CONTROL_DBC", "DATA_ID", "DRIVE_DBC", "EVENTS_TOPIC", "LOCKSTEP",
            "PACKED_BATCH", "PACKED_ENCODING", "PACKED_LAYOUT", "REALTIME", "ROBOT_URDF", "RUN_JSON_KEYS",
-           "RUN_METADATA", "STATS_METADATA", "DamagedChunk", "Frames", "Log", "PackedBatch", "check_file",
-           "data_id_of", "frames_from_packed", "frames_in_order", "is_lockstep", "is_realtime", "load",
+           "RUN_METADATA", "STATS_METADATA", "DamagedChunk", "Frames", "Log", "PackedBatch", "bus_dbc", "check_file",
+           "data_id_of", "frames_from_packed", "frames_in_order", "is_lockstep", "is_realtime", "load", "log_buses",
            "reference_message"]

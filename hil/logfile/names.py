@@ -4,6 +4,7 @@ here, so that a name is spelled once."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 
 # topics
@@ -23,7 +24,20 @@ CONTROL_DBC = "control.dbc"
 DRIVE_DBC = "drive.dbc"
 CONFIG_YAML = "config.yaml"
 ROBOT_URDF = "robot.urdf"
-BUS_DBC = {"control": CONTROL_DBC, "drive": DRIVE_DBC}  # the DBC attachment of each bus
+CLASSIC_BUSES = ("control", "drive")  # the buses of a log whose run metadata names none
+
+
+def bus_dbc(bus: str) -> str:
+    """The DBC attachment of a bus: control.dbc, drive.dbc, drive<N>.dbc."""
+    return f"{bus}.dbc"
+
+
+def log_buses(meta: Mapping[str, str]) -> list[str]:
+    """The buses of a run, in its order: the control bus, then each drive bus (hil.run `buses`)."""
+    try:
+        return list(json.loads(meta["buses"])) or list(CLASSIC_BUSES)
+    except (KeyError, ValueError, TypeError):
+        return list(CLASSIC_BUSES)
 
 RAW_SCHEMA = {
     "type": "object",

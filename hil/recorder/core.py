@@ -20,7 +20,7 @@ class RecorderCore:
     def __init__(self, spec: BenchSpec, path: Path, metadata: dict | None = None):
         self.spec = spec
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = MCAPRecorder(path, {"control": spec.control, "drive": spec.drive},
+        self.rec = MCAPRecorder(path, spec.codecs,
                                 run_metadata(spec, metadata), run_attachments(spec))
         self.rec.event("start", node="recorder", message=str(path))
         self.stop_fields: dict = {}

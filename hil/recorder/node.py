@@ -72,7 +72,7 @@ class RecorderNode(Node):
                     pass
         # a large queue: under --rt the loop's SCHED_FIFO nodes come first, and on a loaded
         # machine the recorder can fall seconds behind before it catches up
-        self.bus = {name: self.spec.open(name, rcvbuf=RCVBUF) for name in ("control", "drive")}
+        self.bus = {name: self.spec.open(name, rcvbuf=RCVBUF) for name in self.spec.buses}
         self._buses += list(self.bus.values())
         self.core = RecorderCore(self.spec, self.path)
         self.rec = self.core.rec

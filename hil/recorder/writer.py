@@ -35,8 +35,6 @@ from hil import config as config_mod
 from hil.logfile.model import RawFrame
 from hil.logfile.names import (
     CONFIG_YAML,
-    CONTROL_DBC,
-    DRIVE_DBC,
     EVENT_SCHEMA,
     EVENTS_TOPIC,
     LOCKSTEP,
@@ -45,6 +43,7 @@ from hil.logfile.names import (
     ROBOT_URDF,
     RUN_METADATA,
     STATS_METADATA,
+    bus_dbc,
     dbc_topic,
     packed_topic,
     raw_topic,
@@ -262,8 +261,7 @@ def run_attachments(spec: BenchSpec) -> dict[str, tuple[str, bytes]]:
 
     cfg = spec.cfg
     return {
-        CONTROL_DBC: ("text/x-dbc", dbc_text(spec.control.db).encode()),
-        DRIVE_DBC: ("text/x-dbc", dbc_text(spec.drive.db).encode()),
+        **{bus_dbc(bus): ("text/x-dbc", dbc_text(c.db).encode()) for bus, c in spec.codecs.items()},
         CONFIG_YAML: ("application/yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False).encode()),
         ROBOT_URDF: ("application/xml", config_mod.urdf_path(cfg).read_bytes()),
     }

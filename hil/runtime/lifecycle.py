@@ -11,9 +11,11 @@ import ctypes
 import gc
 import json
 import os
+import select
 import signal
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import IO, Callable
 
@@ -117,6 +119,38 @@ def drain(bus: can.BusABC, handle: Callable[[can.Message], None], limit: int = 1
         if until is not None and until():
             break
     return n
+
+
+def recv_any(buses: Mapping[str, can.BusABC], timeout: float) -> tuple[str, can.Message] | None:
+    """The next frame of any of `buses` (name, frame), waiting up to `timeout`. One bus waits
+    in its own recv; several in one select() on their sockets (socketcan's and udp's fileno),
+    or, where an interface has none, in turns of 1 ms."""
+    if len(buses) == 1:
+        [(name, bus)] = buses.items()
+        msg = bus.recv(timeout=timeout)
+        return None if msg is None else (name, msg)
+    try:
+        fds = {bus.fileno(): name for name, bus in buses.items()}
+    except (NotImplementedError, AttributeError):
+        fds = None
+    deadline = time.monotonic() + max(0.0, timeout)
+    while True:
+        if fds is not None:
+            ready, _, _ = select.select(list(fds), [], [], max(0.0, deadline - time.monotonic()))
+            names = [fds[fd] for fd in ready]
+        else:
+            names = list(buses)
+        for name in names:
+            msg = buses[name].recv(timeout=0.0 if fds is not None else 0.001 / len(buses))
+            if msg is not None:
+                return name, msg
+        if time.monotonic() >= deadline:
+            return None
+
+
+def drain_all(buses: Mapping[str, can.BusABC], handle: Callable[[str, can.Message], None]) -> int:
+    """`drain` of several buses: every frame already queued on each, `handle(name, frame)`."""
+    return sum(drain(bus, lambda m, name=name: handle(name, m)) for name, bus in buses.items())
 
 
 def is_fresh(msg: can.Message, period_s: float) -> bool:

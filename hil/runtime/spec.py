@@ -25,10 +25,25 @@ class BenchSpec:
 
     @classmethod
     def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> "BenchSpec":
-        specs = bus_specs or {}
-        buses = {name: busmod.resolve(name, getattr(cfg.buses, name), specs.get(name))
-                 for name in ("control", "drive")}
+        specs = dict(bus_specs or {})
+        every = specs.pop("*", None)
+        if unknown := [n for n in specs if n not in cfg.buses.all()]:
+            raise BusError(f"--bus {unknown[0]}=...: this config's buses are {', '.join(cfg.buses.all())}")
+        buses = {name: busmod.resolve(name, b, specs.get(name, every)) for name, b in cfg.buses.all().items()}
         return cls(cfg, buses, **kw)
+
+    @property
+    def drive_buses(self) -> list[str]:
+        """The drive buses, in the config's order."""
+        return self.cfg.buses.drives()
+
+    def drive_bus(self, joint: int) -> str:
+        """The drive bus joint `joint`'s drive is on."""
+        return self.cfg.joints[joint].bus
+
+    def drive_db(self, bus: str):
+        """The drive DBC of one drive bus: the CANSimple frames of the axes on it."""
+        return codec.resolve_drive_db([j.node_id for j in self.cfg.joints if j.bus == bus])
 
     @property
     def dob(self) -> bool:
@@ -43,6 +58,11 @@ class BenchSpec:
     def drive(self) -> codec.DriveCodec:
         return codec.DriveCodec(codec.resolve_drive_db([j.node_id for j in self.cfg.joints]))
 
+    @cached_property
+    def codecs(self) -> dict:
+        """Each bus's codec, by bus: the control codec, and on each drive bus one of its axes."""
+        return {"control": self.control, **{b: codec.DriveCodec(self.drive_db(b)) for b in self.drive_buses}}
+
     def probe(self, emulator: bool = True) -> None:
         """Open and close every bus once (creating vcanN where needed), so a bus that cannot
         be opened fails `hil up` with one line before any process starts. Every bus is claimed
@@ -50,7 +70,7 @@ class BenchSpec:
         be quiet for `busmod.LISTEN_S` (a frame there is someone else's). Without our emulator
         (`emulator=False`) the drives are expected to talk: the drive bus is not listened to, and
         on the control bus what an emulator sends (its NodeStatus, sim-only frames) is allowed."""
-        listen = ("control", "drive") if emulator else ("control",)
+        listen = list(self.buses) if emulator else ["control"]
         allow = {} if emulator else {"control": {
             m.frame_id for m in self.control.db.messages
             if "emulator" in m.senders or m.name == f"NodeStatus_{codec.NODE_EMULATOR}"}}

@@ -24,7 +24,7 @@ from typing import Callable
 from hil.errors import HilError
 from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
-from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV
+from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, recv_any
 from hil.runtime.spawn import NodeProcess, fork_node
 from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
@@ -96,7 +96,7 @@ class Supervisor:
         self.reason = ""
         self._stop_requested = False
         self.fault_proc: Proc | None = None
-        self.drive_tx = None
+        self.drive_tx: dict[str, object] = {}  # per drive bus: a send-only handle (Estop)
 
     # -------------------------------------------------------------- processes
     def _spawn(self, name: str, role: str, joint: int | None = None) -> Proc:
@@ -207,10 +207,11 @@ class Supervisor:
         Every other axis then makes a controlled stop as the nodes are stopped."""
         p, t_detect = self.fault_proc, time.time_ns()
         estop = None
-        if p is not None and p.role == "servo" and self.drive_tx is not None:
-            node = self.spec.cfg.joints[p.joint].node_id
+        if p is not None and p.role == "servo" and self.drive_tx:
+            joint = self.spec.cfg.joints[p.joint]
+            node = joint.node_id
             try:
-                self.drive_tx.send(self.estop_frames[node])
+                self.drive_tx[joint.bus].send(self.estop_frames[node])
                 estop = node
             except Exception:  # noqa: BLE001 - the stop goes on whatever the bus does
                 pass
@@ -264,24 +265,26 @@ class Supervisor:
                 p.popen.wait()
 
     def wait_for_drives(self) -> None:
-        """--no-emulator: every configured drive must heartbeat on the drive bus in time."""
-        dc = self.spec.drive
-        want = {dc.message(f"Axis{j.node_id}_Heartbeat").frame_id: j.node_id for j in self.spec.cfg.joints}
-        bus = self.spec.open("drive", list(want))
+        """--no-emulator: every configured drive must heartbeat on its drive bus in time."""
+        dc, joints = self.spec.drive, self.spec.cfg.joints
+        want = {(j.bus, dc.message(f"Axis{j.node_id}_Heartbeat").frame_id): j.node_id for j in joints}
+        buses = {b: self.spec.open(b, [i for (on, i) in want if on == b]) for b in dict.fromkeys(j.bus for j in joints)}
         seen: set[int] = set()
         deadline = time.monotonic() + self.spec.cfg.runtime.drive_timeout_s
         try:
             while seen != set(want.values()) and time.monotonic() < deadline and not self._stop_requested:
-                msg = bus.recv(timeout=0.05)
-                if msg is not None and msg.arbitration_id in want:
-                    seen.add(want[msg.arbitration_id])
+                got = recv_any(buses, 0.05)
+                if got is not None and (got[0], got[1].arbitration_id) in want:
+                    seen.add(want[got[0], got[1].arbitration_id])
                 self._pump(0.0)
         finally:
-            bus.shutdown()
+            for bus in buses.values():
+                bus.shutdown()
         missing = sorted(set(want.values()) - seen)
         if missing:
+            on = ", ".join(self.spec.buses[b].describe() for b in buses)
             raise HilError(
-                f"no heartbeat from drive node ids {missing} on {self.spec.buses['drive'].describe()} within "
+                f"no heartbeat from drive node ids {missing} on {on} within "
                 f"{self.spec.cfg.runtime.drive_timeout_s:g} s (seen: {sorted(seen)}); check power, wiring, "
                 "termination, bitrate and each drive's CAN node id")
         self._forward({"event": "drives_found", "node": "supervisor", "axes": sorted(seen)})
@@ -303,7 +306,7 @@ class Supervisor:
         try:
             # sends only (Estop to a dead servo's axis), so its receive queue stays small; the
             # frames are built now, so that a fault costs a send and no DBC resolution
-            self.drive_tx = self.spec.open("drive", [SEND_ONLY_ID], rcvbuf=1 << 16)
+            self.drive_tx = {b: self.spec.open(b, [SEND_ONLY_ID], rcvbuf=1 << 16) for b in self.spec.drive_buses}
             self.estop_frames = {j.node_id: self.spec.drive.estop(j.node_id) for j in cfg.joints}
             order = [("recorder", "recorder", None)]
             if self.emulator:
@@ -432,9 +435,9 @@ class Supervisor:
                     pass
             self._terminate([rec], RECORDER_GRACE_S)
             self._pump(0.0)
-        if self.drive_tx is not None:
-            self.drive_tx.shutdown()
-            self.drive_tx = None
+        for bus in self.drive_tx.values():
+            bus.shutdown()
+        self.drive_tx = {}
 
     def _status_line(self, cyc: int, n: int, rate: float) -> dict:
         emu = next(iter(self._role("emulator")), None)

@@ -77,7 +77,8 @@ class ServoCore(Outbox):
         self.id_ref = cc.message(f"{self.ref_message}_J{joint}").frame_id
         self.id_ctl = cc.message(f"NodeStatus_{NODE_CONTROLLER}").frame_id
         # what the kernel (or the in-process engine) delivers to this node
-        self.subscriptions = {"drive": [self.id_hb, self.id_enc], "control": [self.id_ref, self.id_ctl]}
+        self.drive_bus = spec.drive_bus(joint)  # the drive bus its axis is on
+        self.subscriptions = {self.drive_bus: [self.id_hb, self.id_enc], "control": [self.id_ref, self.id_ctl]}
         self.lockstep = spec.lockstep
         self.n = spec.cfg.cycles
         self.bringup_timeout = sc.bringup_timeout_s
@@ -117,7 +118,7 @@ class ServoCore(Outbox):
             if isinstance(cmd, SetInputTorque) and not self.bringup.torque_allowed and (
                     cmd.torque != 0.0 or self.bringup.phase is Phase.WAIT_HEARTBEAT):
                 continue  # no torque to an axis not confirmed in closed loop; none at all if never armed
-            self.emit("drive", command_frame(self.dc, self.node, cmd))
+            self.emit(self.drive_bus, command_frame(self.dc, self.node, cmd))
 
     # ------------------------------------------------------------------- inputs
     def on_frame(self, bus: str, msg: can.Message) -> None:
@@ -161,10 +162,10 @@ class ServoCore(Outbox):
         return self.ref is not None and self.ref.counter == counter(k - 1)
 
     def awaiting(self) -> str | None:
-        """The bus whose next frame the core needs before it can step: "drive" (the next encoder
-        sample), "control" (lockstep: the reference of k-1, until it is lost), or None."""
+        """The bus whose next frame the core needs before it can step: its drive bus (the next
+        encoder sample), "control" (lockstep: the reference of k-1, until it is lost), or None."""
         if not self.enc:
-            return "drive"
+            return self.drive_bus
         if self.lockstep and self.k > 0 and not self.ref_in() and self.stop_at is None:
             return "control"
         return None

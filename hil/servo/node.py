@@ -44,7 +44,8 @@ class ServoNode(Node):
     def activate(self) -> None:
         """Wait for the controller's heartbeat, then bring the axis up."""
         core = self.core
-        for stage, bus, poll_s in ((Stage.WAIT_CONTROLLER, "control", POLL_S), (Stage.BRINGUP, "drive", 0.01)):
+        for stage, bus, poll_s in ((Stage.WAIT_CONTROLLER, "control", POLL_S),
+                                   (Stage.BRINGUP, self.core.drive_bus, 0.01)):
             while not self.stop and core.stage is stage:
                 msg = self.bus[bus].recv(timeout=poll_s)
                 if msg is not None:
@@ -60,20 +61,21 @@ class ServoNode(Node):
         """Until the last cycle; a stop signal (SIGTERM, Ctrl-C) makes a controlled stop, a
         second one an immediate one."""
         core, lockstep = self.core, self.spec.lockstep
-        drive, control = self.bus["drive"], self.bus["control"]
+        on = core.drive_bus
+        drive, control = self.bus[on], self.bus["control"]
         while not core.done:
             if self.stop:
                 if self.stop.count > 1:
                     break
                 core.begin_stop(self.clock.now())
             waiting = core.awaiting()
-            if waiting == "drive":  # the encoder sample
+            if waiting == on:  # the encoder sample
                 msg = drive.recv(timeout=self._wait_s())
                 if msg is not None:
-                    self._feed("drive", msg)
+                    self._feed(on, msg)
                     if not lockstep and core.enc:
                         if not is_fresh(msg, core.p.T):  # a stall held us up: take the backlog
-                            drain(drive, lambda m: self._feed("drive", m))
+                            drain(drive, lambda m: self._feed(on, m))
                         # AccRef(k) cannot precede our JointState(k): none is queued behind (k-1)'s
                         drain(control, lambda m: self._feed("control", m), until=core.ref_in)
             elif waiting == "control":  # lockstep: the reference of k-1

@@ -76,8 +76,12 @@ def interface_names(buses_meta: dict) -> dict[str, str]:
     return names
 
 
-def _bus_rank(bus: str) -> tuple[int, str]:
-    return (BUS_ORDER.index(bus) if bus in BUS_ORDER else len(BUS_ORDER), bus)
+def _bus_rank(bus: str) -> tuple[int, int, str]:
+    """control, drive, drive1, drive2, ..., then any other name."""
+    if bus in BUS_ORDER:
+        return BUS_ORDER.index(bus), 0, bus
+    n = bus[5:]
+    return (1, int(n), bus) if bus.startswith("drive") and n.isdigit() else (len(BUS_ORDER), 0, bus)
 
 
 def export_log(log: Path, fmt: str, out: Path, bus: str = "all",

@@ -34,6 +34,7 @@ from hil.analysis import WINDOW_S, CycleTimes, LogView, frame_bits
 from hil.analysis.busload import window_loads
 from hil.analysis.deviation import joint_series, task_series
 from hil.analysis.dob import dob_series
+from hil.dotted import flatten
 from hil.errors import HilError
 from hil.logfile import CONFIG_YAML, ROBOT_URDF, Log, load
 
@@ -367,7 +368,8 @@ def latencies(rd: RunData, what: str = "latency histograms") -> tuple[dict[str, 
     """Per-node latencies and the loop latency, ns. servo j: sample k -> JointState_Jj(k);
     controller: last JointState(k) -> last AccRef(k); loop: sample k -> last AccRef(k)."""
     rd.need_db("control", what)
-    rd.need_db("drive", what)
+    for bus in rd.drive_buses or ["drive"]:
+        rd.need_db(bus, what)
     if rd.samples() is None:
         raise _Skip(f"{what}: no encoder-estimate frames on the drive bus (the sample instants)")
     present = [j for j in range(len(rd.joints)) if rd.msg("control", f"JointState_J{j}") is not None]
@@ -601,18 +603,6 @@ def plot_log(log: Path, out_dir: Path, progress=None) -> tuple[list[Path], list[
 
 
 # ------------------------------------------------------------------ several runs
-def _flat(d, prefix: str = "") -> dict[str, object]:
-    """A nested config as {"a.b[0].c": value}."""
-    out: dict[str, object] = {}
-    items = d.items() if isinstance(d, dict) else enumerate(d) if isinstance(d, list) else None
-    if items is None:
-        return {prefix: d}
-    for k, v in items:
-        key = f"{prefix}[{k}]" if isinstance(k, int) else (f"{prefix}.{k}" if prefix else str(k))
-        out.update(_flat(v, key))
-    return out
-
-
 def run_labels(runs: list[RunData]) -> list[str]:
     """Each run's label: the settings in which the runs differ (their attached configs, and
     hil.run's mode and engine), as key=value; a run's file name where none differ."""
@@ -620,7 +610,8 @@ def run_labels(runs: list[RunData]) -> list[str]:
 
     def settings(rd: RunData) -> dict[str, object]:
         try:
-            cfg = _flat(yaml.safe_load(rd.log.attachments.get(CONFIG_YAML, b"{}")) or {})
+            # lists by index ("joints[0].g"): runs differing in one joint's setting differ there
+            cfg = flatten(yaml.safe_load(rd.log.attachments.get(CONFIG_YAML, b"{}")) or {}, lists=True)
         except yaml.YAMLError:
             cfg = {}
         cfg.pop("description", None)

@@ -26,7 +26,11 @@ from hil.errors import BusError
 
 CAN_FD_MTU = 72
 CAN_MTU = 16
-UDP_GROUP = {"control": "239.74.163.10", "drive": "239.74.163.11"}
+
+
+def udp_group(bus: str) -> str:
+    """The udp backend's default group of a bus: control .10, drive .11, drive<N> .11 + N."""
+    return "239.74.163.10" if bus == "control" else f"239.74.163.{11 + int(bus[5:] or 0)}"
 
 
 def kernel_has_af_can() -> bool:
@@ -41,7 +45,7 @@ def kernel_has_af_can() -> bool:
 
 @dataclass(frozen=True)
 class ResolvedBus:
-    name: str  # "control" or "drive"
+    name: str  # "control", "drive" or "drive<N>"
     backend: str  # socketcan | udp | <python-can interface>
     channel: str
     fd: bool
@@ -83,7 +87,7 @@ def resolve(name: str, cfg: BusConfig, spec: str | None = None) -> ResolvedBus:
             iface, notice = "udp", f"{name} bus: auto chose udp on loopback (this kernel has no AF_CAN)"
     if iface == "udp":
         group, port = parse_udp_channel(name, chan, cfg.udp_port)
-        return ResolvedBus(name, "udp", group or UDP_GROUP[name], fd, cfg.bitrate, cfg.data_bitrate, port,
+        return ResolvedBus(name, "udp", group or udp_group(name), fd, cfg.bitrate, cfg.data_bitrate, port,
                            notice)
     return ResolvedBus(name, iface, chan or cfg.channel, fd, cfg.bitrate, cfg.data_bitrate, 0, notice)
 
