@@ -8,7 +8,8 @@ For each repeat, alternating so both see the same machine load:
   its cycles timed from the first sample to the last (set-up not counted, as for the
   processes' rate);
 - `--engine processes --lockstep` on paper-fig15, its rate from the log's SimTick times
-  (start-up not counted), in a private network namespace where `unshare -n` works.
+  (on the sim channel; start-up not counted), in a private network namespace where
+  `unshare -n` works.
 
 Then, once: where an in-process cycle's time goes (the cores' on_frame + poll, the
 hand-off to the recorder's process, the engine's delivery; instrumented, so a little slower
@@ -39,7 +40,7 @@ from hil.runtime.spec import BenchSpec
 def spec_of(scenario: str, duration: float) -> BenchSpec:
     cfg, _ = config.load(scenario)
     cfg.duration_s = duration
-    return BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=True)
+    return BenchSpec.build(cfg, {"*": "udp"}, lockstep=True)  # every bus (control, drive, drive1, ..., sim)
 
 
 def inproc_rate(scenario: str, duration: float, out: Path) -> float:

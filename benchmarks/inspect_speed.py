@@ -4,7 +4,8 @@
     python benchmarks/inspect_speed.py [--minutes 1] [--keep FILE]
 
 Generates a bench log of the given length at 1 kHz with 3 joints (the frames a paper-fig15
-run puts on both buses, built with the bench's own codecs and written by its recorder),
+run puts on its buses: control, drive, drive1 and the sim channel; built with the bench's own
+codecs and written by its recorder),
 then, in the same run:
 - times `hil inspect --json` on it in a child process (frames/s, peak RSS), and
 - times a plain loop that decodes every frame with cantools (`Message.decode`), the way a
@@ -32,31 +33,40 @@ import can  # noqa: E402
 
 def generate(path: Path, minutes: float) -> int:
     from hil import config
+    from hil.logfile import SIM_BUS
     from hil.runtime.spec import BenchSpec
     from hil.recorder.writer import MCAPRecorder, run_attachments, run_metadata
 
     cfg, _ = config.load("paper-fig15")
     cfg.duration_s = minutes * 60
-    spec = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=True)
-    cc, dc = spec.control, spec.drive
-    rec = MCAPRecorder(path, {"control": cc, "drive": dc}, run_metadata(spec), run_attachments(spec))
+    spec = BenchSpec.build(cfg, {"*": "udp"}, lockstep=True)
+    rec = MCAPRecorder(path, spec.codecs, run_metadata(spec), run_attachments(spec))
+    nj = cfg.n_joints
+    # each joint's frames on its own buses (paper-fig15: axes 0, 1 on drive, 2 on drive1), each
+    # built by that bus's codec; the monitoring frames on `control`; ground truth on the sim channel
+    dbus = [spec.drive_bus(j) for j in range(nj)]
+    cbus = [spec.control_bus(j) for j in range(nj)]
+    dc = [spec.codecs[b] for b in dbus]
+    cc = [spec.codecs[b] for b in cbus]
+    node = [jc.node_id for jc in cfg.joints]
+    mon, sc = spec.codecs["control"], spec.sim_codec
     t0 = time.time_ns()
     n = cfg.cycles
     frames = 0
     for k in range(n):
         t = t0 + k * 1_000_000
-        q = [0.3 * math.sin(1e-3 * k + j) for j in range(3)]
+        q = [0.3 * math.sin(1e-3 * k + j) for j in range(nj)]
         out: list[tuple[str, can.Message]] = []
-        out += [("drive", dc.encoder_estimates(j, q[j] * 15.9, 0.1)) for j in range(3)]
-        out += [("drive", dc.set_input_torque(j, 0.01 * q[j])) for j in range(3)]
+        out += [(dbus[j], dc[j].encoder_estimates(node[j], q[j] * 15.9, 0.1)) for j in range(nj)]
+        out += [(dbus[j], dc[j].set_input_torque(node[j], 0.01 * q[j])) for j in range(nj)]
         if k % 10 == 0:
-            out += [("drive", dc.heartbeat(j, 0, 8)) for j in range(3)]
-            out += [("control", cc.node_status(1 + j, 2, 1, k, 0, 0, k // 10)) for j in range(3)]
-        out += [("control", cc.joint_state(j, k, Q=q[j], Qd=0.1, TauDisHat=1.0, Iq=0.1)) for j in range(3)]
-        out += [("control", cc.acc_ref(j, 0.5, k)) for j in range(3)]
-        out += [("control", m) for m in cc.grouped("MonitorJoint", k, QCmd=q, QdCmd=[0.1] * 3)]
-        out += [("control", m) for m in cc.grouped("SimTruth", k, QTrue=q, QdTrue=[0.1] * 3, TauDis=[1.0] * 3)]
-        out.append(("control", cc.encode("SimTick", {"Cycle": k, "Applied": 7}, k)))
+            out += [(dbus[j], dc[j].heartbeat(node[j], 0, 8)) for j in range(nj)]
+            out += [(cbus[j], cc[j].node_status(1 + j, 2, 1, k, 0, 0, k // 10)) for j in range(nj)]
+        out += [(cbus[j], cc[j].joint_state(j, k, Q=q[j], Qd=0.1, TauDisHat=1.0, Iq=0.1)) for j in range(nj)]
+        out += [(cbus[j], cc[j].acc_ref(j, 0.5, k)) for j in range(nj)]
+        out += [("control", m) for m in mon.grouped("MonitorJoint", k, QCmd=q, QdCmd=[0.1] * nj)]
+        out += [(SIM_BUS, m) for m in sc.grouped("SimTruth", k, QTrue=q, QdTrue=[0.1] * nj, TauDis=[1.0] * nj)]
+        out.append((SIM_BUS, sc.encode("SimTick", {"Cycle": k, "Applied": 7}, k)))
         for i, (bus, m) in enumerate(out):
             m.timestamp = (t + 20_000 * i) / 1e9
             rec.record(bus, m)

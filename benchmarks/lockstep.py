@@ -4,11 +4,14 @@
     python benchmarks/lockstep.py [--duration S] [--repeat N] [--rt]
 
 The bench: `hil up paper-fig15 --lockstep --bus udp` with 3 joints and the recorder on;
-its rate is taken from the log (SimTick timestamps, first to last), so process start-up
-is not counted. The bare chain: the same processes, hops, frames per cycle and kernel
-filters on the same udp backend, doing no computation (no DBC codec, no DOB, no
-dynamics, a receive-only recorder). Runs alternate, bench and bare, so both see the
-same machine load. Runs inside a private network namespace where `unshare -n` works.
+its rate is taken from the log (SimTick timestamps on the sim channel, first to last), so
+process start-up is not counted. The bare chain: the same processes, buses, hops, frames
+per cycle and kernel filters on the same udp backend, doing no computation (no DBC codec,
+no DOB, no dynamics, a receive-only recorder). Its buses are the bench's (`layout`): the
+control bus, each drive bus a joint is on (paper-fig15: joints 0 and 1 on `drive`, joint 2
+on `drive1`) and the sim channel, where the emulator's ground truth goes. Runs alternate,
+bench and bare, so both see the same machine load. Runs inside a private network namespace
+where `unshare -n` works.
 
 With --rt the bench runs with `hil up --rt` and every bare-chain process gets the same
 scheduling as its bench counterpart (SCHED_FIFO at the role's priority, where permitted).
@@ -25,26 +28,78 @@ import os
 import subprocess
 import tempfile
 import time
+from functools import cache
+from typing import NamedTuple
 
 import can
 
 import netns
 
+SCENARIO = "paper-fig15"  # the bench's scenario: the bare chain has its joints and buses
 N_JOINTS = 3
-CONTROL = ("239.74.163.60", 43160)
-DRIVE = ("239.74.163.61", 43161)
 ENC, TORQUE = 0x09, 0x0E
-ACC, JS, MON, TRUTH, TICK = 0x100, 0x120, 0x140, 0x1FFF0000, 0x1FFF0100
+ACC, JS, MON, TRUTH, TICK = 0x100, 0x120, 0x140, 0x1FFF0000, 0x1FFF0100  # TRUTH, TICK: on the sim channel
+RECORDER_STATUS = 0x7F0  # an id nobody sends in the bare chain: the kernel filter drops every frame
+SEND_ONLY = 0x7FF  # a send-only handle's filter, as the bench's (`hil.runtime.spec.SEND_ONLY_ID`)
+SIM = "sim"  # the sim channel (`hil.logfile.SIM_BUS`): SimTruth, SimTick
+BARE_GROUP, BARE_PORT = 60, 43160  # bus i of the bare chain: 239.74.163.(60 + i), port 43160 + i (no bench's)
+
+
+class Layout(NamedTuple):
+    buses: dict[str, tuple[str, int, bool]]  # bus -> (udp group, port, CAN FD), in the bench's order
+    drive: list[str]  # joint j's drive bus
+    control: list[str]  # joint j's control bus
+
+    @property
+    def drives(self) -> list[str]:
+        return [b for b in self.buses if b.rstrip("0123456789") == "drive"]
+
+    @property
+    def controls(self) -> list[str]:
+        return [b for b in self.buses if b.rstrip("0123456789") == "control"]
+
+
+@cache
+def layout() -> Layout:
+    """The bench's buses in SCENARIO, each on a bare group and port of its own: its real buses
+    (`Config.bus_plan`: control, drive, drive1 for the default arm), then the sim channel; CAN FD
+    where the bench's bus is; and each joint's drive and control bus."""
+    from hil import config
+    from hil.logfile import SIM_BUS
+
+    assert SIM == SIM_BUS
+    cfg, _ = config.load(SCENARIO)
+    if cfg.n_joints != N_JOINTS:
+        raise SystemExit(f"{SCENARIO} has {cfg.n_joints} joints; the bare chain has {N_JOINTS}")
+    every = cfg.buses.all()
+    names = [*cfg.bus_plan(), SIM]
+    return Layout({b: (f"239.74.163.{BARE_GROUP + i}", BARE_PORT + i, every[b].data_bitrate is not None)
+                   for i, b in enumerate(names)},
+                  [j.drive_bus for j in cfg.joints], [j.control_bus for j in cfg.joints])
 
 
 _OPEN: list[can.BusABC] = []  # this process's buses
 
 
-def _bus(addr, ids=None, fd=True):
+def _bus(name: str, ids=None, **kw) -> can.BusABC:
+    """Open bus `name` of the bare chain (`layout`), with exact-ID kernel filters when `ids` is given."""
+    group, port, fd = layout().buses[name]
     flt = None if ids is None else [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
                                      "extended": i > 0x7FF} for i in ids]
-    _OPEN.append(can.Bus(interface="hil_udp", channel=addr[0], port=addr[1], fd=fd, can_filters=flt))
+    _OPEN.append(can.Bus(interface="hil_udp", channel=group, port=port, fd=fd, can_filters=flt, **kw))
     return _OPEN[-1]
+
+
+def _drives_of_emulator() -> dict[str, can.BusABC]:
+    """The emulator's drive buses, each filtered to the torque frames of its axes."""
+    lay = layout()
+    return {b: _bus(b, [(j << 5) | TORQUE for j in range(N_JOINTS) if lay.drive[j] == b]) for b in lay.drives}
+
+
+def _controls_of_controller() -> dict[str, can.BusABC]:
+    """The controller's control buses (every one in the plan), each filtered to its joints' JointStates."""
+    lay = layout()
+    return {b: _bus(b, [JS + j for j in range(N_JOINTS) if lay.control[j] == b]) for b in lay.controls}
 
 
 def _proc(target, *args):
@@ -68,28 +123,36 @@ def _rt(role, rt):
 
 
 def _bare_emulator(cycles, ready, go, result, rt):
+    """Each cycle: the 3 encoder frames, each on its joint's drive bus; every torque frame, from
+    whichever drive bus (`recv_any`, as the bench's emulator waits); the truth on the sim channel.
+    On the control bus it hears only the recorder, as the bench's."""
+    from hil.runtime.lifecycle import recv_any
+
     _rt("emulator", rt)
-    drive = _bus(DRIVE, [(j << 5) | TORQUE for j in range(N_JOINTS)], fd=False)
-    control = _bus(CONTROL, [])
+    lay = layout()
+    drives = _drives_of_emulator()
+    _bus("control", [RECORDER_STATUS])
+    sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_tx`
     ready.release()
     go.wait()
     t0 = time.perf_counter()
     for k in range(cycles):
         for j in range(N_JOINTS):
-            drive.send(_msg((j << 5) | ENC, 8, fd=False))
+            drives[lay.drive[j]].send(_msg((j << 5) | ENC, 8, fd=False))
         got = 0
         while got < N_JOINTS:
-            if drive.recv(2.0) is None:
+            if recv_any(drives, 2.0) is None:
                 raise SystemExit("bare emulator: timeout")
             got += 1
-        control.send(_msg(TRUTH, 64))
+        sim.send(_msg(TRUTH, 64))
     result.put(cycles / (time.perf_counter() - t0))
 
 
 def _bare_servo(j, cycles, ready, go, rt):
     _rt("servo", rt)
-    drive = _bus(DRIVE, [(j << 5) | ENC], fd=False)
-    control = _bus(CONTROL, [ACC + j])
+    lay = layout()
+    drive = _bus(lay.drive[j], [(j << 5) | ENC])
+    control = _bus(lay.control[j], [ACC + j])
     ready.release()
     go.wait()
     for k in range(cycles):
@@ -102,17 +165,22 @@ def _bare_servo(j, cycles, ready, go, rt):
 
 
 def _bare_controller(cycles, ready, go, rt):
+    """Each cycle: every JointState (on one control bus, that bus's recv, as before), then each
+    joint's AccRef on its control bus and the monitoring frame on `control`."""
+    from hil.runtime.lifecycle import recv_any
+
     _rt("controller", rt)
-    control = _bus(CONTROL, [JS + j for j in range(N_JOINTS)])
+    lay = layout()
+    buses = _controls_of_controller()
     ready.release()
     go.wait()
     for _k in range(cycles):
         for _j in range(N_JOINTS):
-            if control.recv(2.0) is None:
+            if recv_any(buses, 2.0) is None:
                 raise SystemExit("bare controller: timeout")
         for j in range(N_JOINTS):
-            control.send(_msg(ACC + j, 8))
-        control.send(_msg(MON, 64))
+            buses[lay.control[j]].send(_msg(ACC + j, 8))
+        buses["control"].send(_msg(MON, 64))
 
 
 def _bare_recorder(stop, ready, rt):
@@ -121,7 +189,7 @@ def _bare_recorder(stop, ready, rt):
 
     if not rt:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    buses = [_bus(CONTROL), _bus(DRIVE, fd=False)]
+    buses = [_bus(b) for b in layout().buses]  # every bus, the sim channel too, as the bench's
     ready.release()
     while not stop.is_set():
         for b in buses:
@@ -131,6 +199,7 @@ def _bare_recorder(stop, ready, rt):
 
 
 def bare_chain(cycles: int, rt: bool) -> float:
+    layout()  # resolved once, here: the forked processes inherit it
     ctx = mp.get_context("fork")
     ready, go, stop, result = ctx.Semaphore(0), ctx.Event(), ctx.Event(), ctx.Queue()
     procs = [ctx.Process(target=_proc, args=(_bare_recorder, stop, ready, rt))]
@@ -162,9 +231,10 @@ def bench_run(duration: float, out: Path, rt: bool) -> float:
         raise SystemExit(f"bench run failed: {r.stderr.strip()}")
     path = Path(r.stdout.strip().splitlines()[-1])
     from hil.analysis import load
+    from hil.logfile import SIM_BUS
 
     log = load(path)
-    tick = log.buses["control"][TICK]
+    tick = log.buses[SIM_BUS][TICK]  # SimTick: on the sim channel
     return (len(tick.t) - 1) / ((tick.t[-1] - tick.t[0]) / 1e9)
 
 

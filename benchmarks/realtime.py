@@ -8,13 +8,15 @@ deadline k+1.
 
 - The bench: `hil up SCENARIO --bus udp --duration S` (realtime, 3 joints, recorder on). Its
   work is done when every joint's AccRef(k) is on the bus (the servos need it for cycle k+1).
-- The bare chain: the same six processes and hops on the same udp backend, doing no other
-  work (no codec, no models, no DOB): at each absolute 1 ms deadline the emulator sends 3
-  encoder frames, each servo answers with a JointState and a torque frame, the controller
-  sends 3 AccRefs (and its monitoring frame) after the last JointState, the emulator sends
-  its ground truth at mid-period and collects the torques, a receive-only recorder polls
-  both buses as the bench's does. The frames carry the cycle number; the misses come from
-  the bare recorder's kernel receive times, as the bench's come from its log.
+- The bare chain: the same six processes, buses and hops on the same udp backend, doing no
+  other work (no codec, no models, no DOB): at each absolute 1 ms deadline the emulator sends
+  3 encoder frames, each on its joint's drive bus (paper-fig15: joints 0, 1 on `drive`, 2 on
+  `drive1`), each servo answers with a JointState and a torque frame, the controller sends 3
+  AccRefs (and its monitoring frame) after the last JointState, the emulator sends its ground
+  truth on the sim channel at mid-period and collects the torques from every drive bus, a
+  receive-only recorder polls every bus (control, the drive buses, sim) as the bench's does.
+  The frames carry the cycle number; the misses come from the bare recorder's kernel receive
+  times, as the bench's come from its log.
 - The empty loop: in another process at the same time as either (it starts before and ends
   after), absolute 1 ms deadlines on the same monotonic clock with the same busy-wait tail,
   doing no work. Its work is done when it wakes up.
@@ -53,12 +55,12 @@ import numpy as np
 
 import netns
 import node_cost
-from lockstep import ACC, CONTROL, DRIVE, ENC, JS, MON, N_JOINTS, TICK, TORQUE, TRUTH, _OPEN, _proc, _rt
+from lockstep import (ACC, ENC, JS, MON, N_JOINTS, RECORDER_STATUS, SEND_ONLY, SIM, TICK, TORQUE, TRUTH,
+                      _bus, _controls_of_controller, _drives_of_emulator, _proc, _rt, layout)
 
 T = 0.001
 START_S = 0.002  # from "go" to the bare emulator's first deadline, as the bench's (`EmulatorCore.start`)
 LATE_MARGIN = 0.25  # the bare emulator collects the torques until this many periods before the next deadline
-RECORDER_STATUS = 0x7F0  # an id nobody sends in the bare chain: the kernel filter drops every frame
 WINDOW_MARGIN_S = 1.0  # the steady part: this long after the cycles start to this long before they end
 
 
@@ -94,14 +96,13 @@ def bench_cycles(path: Path) -> dict:
 
     log = load(path)
     view = LogView(log)  # hil inspect's view: DBCs from the log, CRC-checked frames, counters unwrapped
-    db, ddb = view.dbs["control"], view.dbs["drive"]
     events = {e["event"]: e for e in log.events}
     missing = [name for name in ("schedule", "done") if name not in events]
     if missing:
         raise SystemExit(f"{path}: no emulator {' or '.join(missing)} event in the log; cannot judge the run")
     t0, n_cycles = events["schedule"]["t0_wall_ns"], int(events["done"]["cycle"])
-    enc = [log.buses["drive"][m.frame_id].t for m in ddb.messages
-           if m.name.endswith("Get_Encoder_Estimates") and m.frame_id in log.buses["drive"]]
+    enc = [log.buses[bus][m.frame_id].t for bus in view.drive_buses for m in view.dbs[bus].messages
+           if m.name.endswith("Get_Encoder_Estimates") and m.frame_id in log.buses.get(bus, {})]
     # a sample goes out at or just after its deadline: floor finds its cycle
     enc_cycle = [np.clip(np.floor((t - t0) / (T * 1e9)).astype(np.int64), 0, n_cycles - 1) for t in enc]
     sampled = np.ones(n_cycles, bool)
@@ -122,7 +123,7 @@ def bench_cycles(path: Path) -> dict:
         ok = i >= 0  # not in a skipped cycle
         ts[i[ok]] = np.fmin(ts[i[ok]], t[ok])
     done = np.full(n, -np.inf)
-    for m in db.messages:
+    for m in (m for bus in view.control_buses for m in view.dbs[bus].messages):
         d = view.decoded("control", m.name) if m.name.startswith("AccRef_J") else None
         if d is not None:
             # paired as hil inspect pairs them: by counter (in realtime unwrapped with the frame
@@ -194,21 +195,15 @@ def judge(b: dict, e, period_ns: float = T * 1e9) -> dict:
 
 
 # ------------------------------------------------------------------ the bare chain, realtime
-# lockstep.py's bare chain (its buses, groups, ids, frame sizes, scheduling), on the bench's
-# realtime schedule. Every frame carries its cycle number in its first 4 bytes.
+# lockstep.py's bare chain (its buses, groups, ids, frame sizes, scheduling: `lockstep.layout`,
+# the bench's buses), on the bench's realtime schedule. Every frame carries its cycle number
+# in its first 4 bytes.
 
 def _name(name: str) -> None:
     try:
         ctypes.CDLL(None).prctl(15, f"bare-{name}".encode()[:15], 0, 0, 0)  # PR_SET_NAME
     except (OSError, AttributeError):
         pass
-
-
-def _open(addr, ids=None, fd=True, **kw) -> can.BusABC:
-    flt = None if ids is None else [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
-                                     "extended": i > 0x7FF} for i in ids]
-    _OPEN.append(can.Bus(interface="hil_udp", channel=addr[0], port=addr[1], fd=fd, can_filters=flt, **kw))
-    return _OPEN[-1]
 
 
 def _frame(i: int, n: int, k: int, fd: bool = True) -> can.Message:
@@ -226,18 +221,21 @@ def _fresh(msg: can.Message) -> bool:
 
 
 def _rt_emulator(cycles, busy, ready, go, out, rt):
-    """Sample k (3 encoder frames) at t0 + k T, at SCHED_FIFO 80 from the sleep before it until it
-    is sent and 55 after (with --rt); the truth of k-1 at mid-period; the torques of k until
-    T/4 before the next deadline; a stall's missed periods skipped, as the bench's emulator."""
-    from hil.runtime.lifecycle import Clock
+    """Sample k (3 encoder frames, each on its joint's drive bus) at t0 + k T, at SCHED_FIFO 80
+    from the sleep before it until it is sent and 55 after (with --rt); the truth of k-1 at
+    mid-period, on the sim channel; the torques of k, from every drive bus, until T/4 before the
+    next deadline; a stall's missed periods skipped, as the bench's emulator."""
+    from hil.runtime.lifecycle import Clock, recv_any
     from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 
     _name("emulator")
     _rt("emulator", rt)
     urgent = fifo_priority()
     calm = min(EMULATOR_BETWEEN_SAMPLES, urgent) if urgent else None
-    drive = _open(DRIVE, [(j << 5) | TORQUE for j in range(N_JOINTS)], fd=False)
-    control = _open(CONTROL, [RECORDER_STATUS])  # the bench's emulator hears only the recorder there
+    lay = layout()
+    drives = _drives_of_emulator()
+    _bus("control", [RECORDER_STATUS])  # the bench's emulator hears only the recorder there
+    sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_tx`
     clock = Clock()
     ready.release()
     go.wait()
@@ -256,23 +254,24 @@ def _rt_emulator(cycles, busy, ready, go, out, rt):
             set_fifo_priority(urgent)
         clock.sleep_until(t0 + k * T, busy)
         for j in range(N_JOINTS):
-            drive.send(_frame((j << 5) | ENC, 8, k, fd=False))
+            drives[lay.drive[j]].send(_frame((j << 5) | ENC, 8, k, fd=False))
         if calm:
             set_fifo_priority(calm)
         clock.sleep_until(t0 + (k + 0.5) * T)
-        control.send(_frame(TRUTH, 64, k - 1))
-        control.send(_frame(TICK, 8, k - 1))
+        sim.send(_frame(TRUTH, 64, k - 1))
+        sim.send(_frame(TICK, 8, k - 1))
         got = 0
-        while (msg := drive.recv(0.0)) is not None:
-            got += _k(msg) == k
+        for drive in drives.values():
+            while (msg := drive.recv(0.0)) is not None:
+                got += _k(msg) == k
         cutoff = t0 + (k + 1 - LATE_MARGIN) * T
         while got < N_JOINTS:
             left = cutoff - clock.now()
-            msg = drive.recv(left) if left > 0 else None
-            if msg is None:
+            one = recv_any(drives, left) if left > 0 else None
+            if one is None:
                 late += 1  # the bench holds the previous setpoint of a late axis
                 break
-            got += _k(msg) == k
+            got += _k(one[1]) == k
         k += 1
     np.savez(out, t0_wall_ns=t0_wall, skips=np.array(skips, dtype=np.int64).reshape(-1, 2), late=late)
 
@@ -282,8 +281,9 @@ def _rt_servo(j, ready, stop, rt):
     queue, then JointState(k) and torque(k)."""
     _name(f"servo{j}")
     _rt("servo", rt)
-    drive = _open(DRIVE, [(j << 5) | ENC], fd=False)
-    control = _open(CONTROL, [ACC + j])
+    lay = layout()
+    drive = _bus(lay.drive[j], [(j << 5) | ENC])
+    control = _bus(lay.control[j], [ACC + j])
     ready.release()
     while True:
         msg = drive.recv(0.05)
@@ -302,27 +302,33 @@ def _rt_servo(j, ready, stop, rt):
 
 
 def _rt_controller(ready, stop, rt):
-    """Once every joint's JointState(k) is in: AccRef(k) of each joint, then the monitoring frame."""
+    """Once every joint's JointState(k) is in (from every control bus): AccRef(k) of each joint on
+    its control bus, then the monitoring frame on `control`."""
+    from hil.runtime.lifecycle import recv_any
+
     _name("controller")
     _rt("controller", rt)
-    control = _open(CONTROL, [JS + j for j in range(N_JOINTS)])
+    lay = layout()
+    buses = _controls_of_controller()
     ready.release()
     latest, sent = [-1] * N_JOINTS, -1
     while True:
-        msg = control.recv(0.01)
-        if msg is None:
+        one = recv_any(buses, 0.01)
+        if one is None:
             if stop.is_set():
                 return
             continue
+        msg = one[1]
         latest[msg.arbitration_id - JS] = _k(msg)
         if not _fresh(msg):  # we are late: skip to the newest
-            while (m := control.recv(0.0)) is not None:
-                latest[m.arbitration_id - JS] = _k(m)
+            for control in buses.values():
+                while (m := control.recv(0.0)) is not None:
+                    latest[m.arbitration_id - JS] = _k(m)
         k = latest[0]
         if k > sent and all(x == k for x in latest):
             for jj in range(N_JOINTS):
-                control.send(_frame(ACC + jj, 8, k))
-            control.send(_frame(MON, 64, k))
+                buses[lay.control[jj]].send(_frame(ACC + jj, 8, k))
+            buses["control"].send(_frame(MON, 64, k))
             sent = k
 
 
@@ -334,7 +340,7 @@ def _rt_recorder(stop, ready, out, cycles, rt):
     _name("recorder")
     if not rt:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    buses = [_open(CONTROL, rcvbuf=RCVBUF), _open(DRIVE, fd=False, rcvbuf=RCVBUF)]
+    buses = [_bus(b, rcvbuf=RCVBUF) for b in layout().buses]  # every bus, the sim channel too
     fds = {b.fileno(): b for b in buses}
     got: list[list] = []
     ready.release()
@@ -451,6 +457,7 @@ def _order(name: str) -> tuple:
 
 def run_bare(a, tmp: str, rt: bool, busy: float, cycles: int) -> dict:
     empty, evt = _empty(mp.get_context("spawn"), a.duration + 3.0, busy, f"{tmp}/empty.npz", rt)
+    layout()  # resolved once, here: the forked processes inherit it
     ctx = mp.get_context("fork")
     ready, go, stop = ctx.Semaphore(0), ctx.Event(), ctx.Event()
     procs = {"recorder": ctx.Process(target=_proc, args=(_rt_recorder, stop, ready, f"{tmp}/rec.npz", cycles, rt)),

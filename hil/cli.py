@@ -137,6 +137,11 @@ def up(
     data_id: Annotated[Optional[str], typer.Option(
         "--data-id", metavar="ID", help="pin the run's 16-bit E2E data ID (default: a random one per run), e.g. to "
                           "reproduce a lockstep run's frames byte for byte")] = None,
+    force: Annotated[bool, typer.Option("--force", help="run a bus plan whose worst-case timing (response-time "
+                                        "analysis) cannot meet its deadlines, instead of refusing it")] = False,
+    wire: Annotated[bool, typer.Option("--wire", help="with --engine inproc: each bus serializes its frames at "
+                                       "its bitrate, arbitrated by ID, in virtual time (delays and deadline "
+                                       "misses an overloaded wire would cause)")] = False,
     quiet: Annotated[bool, typer.Option("-q", "--quiet", help="only errors on stderr, and the log's path on "
                                         "stdout: log=$(hil up -q ...)")] = False,
 ) -> None:
@@ -148,7 +153,7 @@ def up(
         cfg = _load(scenario, duration, seed, law, no_dob)
         torque = enable_torque or not no_emulator
         spec = plan(cfg, engine=engine, bus_specs=_bus_specs(bus), lockstep=lockstep, torque_enabled=torque, rt=rt,
-                    data_id=_data_id(data_id), emulator=not no_emulator)
+                    data_id=_data_id(data_id), emulator=not no_emulator, force=force, wire=wire)
         lockstep = spec.lockstep
         if not torque:
             say("hil: torque disabled: the drives stay idle (a dry run); pass --enable-torque to "
@@ -164,9 +169,10 @@ def up(
                    f"{'lockstep' if lockstep else 'realtime'}, {where}, data ID 0x{spec.data_id:04X}",
                    err=True)
         if not quiet:  # what real wires would make of this plan (the udp backend has no wire timing)
-            from hil.analysis.rta import plan_warnings
+            from hil.analysis.rta import plan_summary, plan_warnings
 
-            for line in plan_warnings(spec, sim=not no_emulator):
+            say(f"hil: {plan_summary(spec)}", err=True)
+            for line in plan_warnings(spec) if force else ():
                 say(f"hil: warning: {line}", err=True)
         tty = sys.stderr.isatty()
         shown = [-PROGRESS_S]
@@ -185,7 +191,7 @@ def up(
                 say(f"hil: running: {line}", err=True)
 
         res = run_bench(spec, path, engine=engine, on_status=show, emulator=not no_emulator,
-                        on_started=lambda line: say(f"hil: {line}", err=True))
+                        on_started=lambda line: say(f"hil: {line}", err=True), wire=wire)
     except HilError as err:
         _fail(err)
     except KeyboardInterrupt:  # before the bench's own handlers: nothing was started

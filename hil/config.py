@@ -47,7 +47,8 @@ class PlantJoint(_Strict):
 class JointConfig(_Strict):
     name: str  # the URDF joint's name
     node_id: int = Field(ge=0, le=63)  # its drive's CAN node id (ODrive axis0.config.can.node_id)
-    bus: str = "drive"  # the drive bus its drive is on: drive or a drive<N> of `buses`
+    drive_bus: str = "drive"  # the drive bus its drive is on: drive, drive1 or a drive<N> of `buses`
+    control_bus: str = "control"  # the control bus its servo is on: control or a control<N> of `buses`
     gear_ratio: Pos = 100.0  # motor turns per joint turn
     direction: Literal[1, -1] = 1  # 1 or -1: the motor's sense against the joint's
     J_n: Pos  # kg m^2 nominal inertia, joint side (eq. 2)
@@ -63,7 +64,7 @@ def _arm3_joints() -> list[JointConfig]:
                     plant=PlantJoint(kt_ratio=0.95, viscous=2.0, coulomb=3.0)),  # large slewing bearing
         JointConfig(name="shoulder", node_id=1, J_n=1.5, tau_max=80.0,
                     plant=PlantJoint(kt_ratio=1.05, ripple=0.02)),
-        JointConfig(name="elbow", node_id=2, J_n=0.6, tau_max=40.0,
+        JointConfig(name="elbow", node_id=2, J_n=0.6, tau_max=40.0, drive_bus="drive1",  # two axes a drive bus
                     plant=PlantJoint(kt_ratio=0.97)),
     ]
 
@@ -225,24 +226,28 @@ class BusConfig(_Strict):
     udp_port: int = Field(ge=1024, le=65535)  # the udp backend's port
 
 
-DRIVE_BUS = re.compile(r"drive\d*")  # the drive buses' names: drive, drive1, drive2, ...
+EXTRA_BUS = re.compile(r"(control|drive)\d+")  # further buses: control1, ..., drive2, ...
 
 
 class BusesConfig(_Strict):
-    """The control bus and one or more drive buses. A drive bus beyond `drive` is a key named
-    drive<N> with a BusConfig of its own; each joint names the drive bus its drive is on
-    (`joints[].bus`)."""
+    """The control bus, the drive buses and the sim channel. Further buses are keys named
+    control<N> or drive<N>, with a BusConfig each; each joint names the control bus its servo
+    is on and the drive bus its drive is on (`joints[].control_bus`, `joints[].drive_bus`).
+    The controller is on every control bus in use; its monitoring frames, the emulator's and
+    the recorder's stay on `control`. A bus no joint is on is not opened."""
 
     model_config = ConfigDict(extra="allow")
     __pydantic_extra__: dict[str, BusConfig]
     control: BusConfig = BusConfig(channel="vcan0", data_bitrate=5_000_000, udp_port=43120)  # CAN FD: the control frames
     drive: BusConfig = BusConfig(channel="vcan1", udp_port=43121)  # classic CAN: ODrive CANSimple
+    drive1: BusConfig = BusConfig(channel="vcan2", udp_port=43122)  # a second drive bus: 1 Mbit/s classic CAN carries two ODrive axes at 1 kHz within 80 %
+    sim: BusConfig = BusConfig(channel="vcansim", data_bitrate=5_000_000, udp_port=43119)  # the emulator's sim-only frames (dbc/sim.dbc), a channel no real bus carries
 
     @model_validator(mode="after")
     def _names(self) -> "BusesConfig":
         for name in self.__pydantic_extra__ or {}:
-            if not DRIVE_BUS.fullmatch(name):
-                raise ValueError(f"buses.{name}: a known key (control, drive) or a drive bus named drive<N>")
+            if not EXTRA_BUS.fullmatch(name):
+                raise ValueError(f"buses.{name}: a known key (control, drive, drive1, sim), control<N> or drive<N>")
         seen: dict[tuple, str] = {}
         for name, b in self.all().items():
             for what, key in (("channel", b.channel), ("udp_port", b.udp_port)):
@@ -252,17 +257,29 @@ class BusesConfig(_Strict):
         return self
 
     def all(self) -> dict[str, BusConfig]:
-        """Every bus by name: control, drive, then the further drive buses in the file's order."""
-        return {"control": self.control, "drive": self.drive, **(self.__pydantic_extra__ or {})}
+        """Every bus by name: the real ones (`real`), then the sim channel."""
+        return {**self.real(), "sim": self.sim}
+
+    def real(self) -> dict[str, BusConfig]:
+        """The buses a real robot has: the control buses, then the drive buses."""
+        b = {"control": self.control, "drive": self.drive, "drive1": self.drive1, **(self.__pydantic_extra__ or {})}
+        return {n: b[n] for n in (*self.controls(), *self.drives())}
+
+    def controls(self) -> list[str]:
+        return ["control", *(n for n in self.__pydantic_extra__ or {} if n.startswith("control"))]
 
     def drives(self) -> list[str]:
-        return [n for n in self.all() if n != "control"]
+        return ["drive", "drive1", *(n for n in self.__pydantic_extra__ or {} if n.startswith("drive"))]
 
 
 class Limit(_Strict):
     key: str  # a `hil inspect --json` key path; '*' matches one level
     op: Literal["<=", "<", ">=", ">", "=="]  # <=, <, >=, > or ==
     value: float  # the threshold
+
+
+BUS_LIMITS = (Limit(key="buses.*.load_pct", op="<=", value=80.0),  # worst-case stuffing, as canbusload
+              Limit(key="buses.*.rta.frames_late", op="==", value=0))  # every frame within its deadline
 
 
 class RuntimeConfig(_Strict):
@@ -319,6 +336,7 @@ class Config(_Strict):
     buses: BusesConfig = BusesConfig()  # the control and drive buses
     runtime: RuntimeConfig = RuntimeConfig()  # liveness timeouts and realtime scheduling
     limits: list[Limit] = []  # what `hil check` and `hil up --check` apply to the log
+    bus_limits: bool = True  # add to `limits` that every real bus carries <= 80 % (worst case) and meets its RTA
     faults: list[Fault] = []  # fault injection (the fault-<kind> scenarios)
 
     @model_validator(mode="after")
@@ -337,12 +355,11 @@ class Config(_Strict):
         ids = [j.node_id for j in self.joints]
         if len(set(ids)) != n:
             raise ValueError("joints: node_id values must be unique")
-        drives = self.buses.drives()
-        for i, j in enumerate(self.joints):
-            if j.bus not in drives:
-                raise ValueError(f"joints[{i}].bus: one of the drive buses {', '.join(drives)}, got {j.bus!r}")
-        if idle := [b for b in drives if b != "drive" and all(j.bus != b for j in self.joints)]:
-            raise ValueError(f"buses.{idle[0]}: no joint is on it (joints[].bus)")
+        for kind, names in (("drive", self.buses.drives()), ("control", self.buses.controls())):
+            for i, j in enumerate(self.joints):
+                if getattr(j, f"{kind}_bus") not in names:
+                    raise ValueError(f"joints[{i}].{kind}_bus: one of the {kind} buses {', '.join(names)}, "
+                                     f"got {getattr(j, f'{kind}_bus')!r}")
         for i, d in enumerate(self.emulator.disturbances):
             if d.joint not in names and not (isinstance(d.joint, int) and 0 <= d.joint < n):
                 raise ValueError(f"emulator.disturbances[{i}].joint: a joint index 0..{n - 1} or one of "
@@ -366,7 +383,15 @@ class Config(_Strict):
                 raise ValueError("control.space: task needs a task_path trajectory")
         elif len(tr.start_q) != n:
             raise ValueError(f"trajectory.start_q: expected {n} joint values")
+        if self.bus_limits:  # a plan real wires could not carry fails `hil check` (a limit the scenario sets stays)
+            self.limits += [lim.model_copy() for lim in BUS_LIMITS if all(x.key != lim.key for x in self.limits)]
         return self
+
+    def bus_plan(self) -> list[str]:
+        """The real buses of the run: `control` (the controller's monitoring frames are there), then
+        each further control bus and each drive bus some joint is on, in `buses`' order."""
+        used = {"control"} | {j.control_bus for j in self.joints} | {j.drive_bus for j in self.joints}
+        return [b for b in self.buses.real() if b in used]
 
     @property
     def n_joints(self) -> int:

@@ -43,6 +43,7 @@ from typing import Any
 
 import yaml
 
+from hil import dotted
 from hil.errors import ConfigError, HilError
 
 CONTRACT = ("run", "status", "error", "log", "seed")  # the table's first columns, in order
@@ -436,24 +437,16 @@ def _allow_children() -> None:
 
 def flatten(report: dict) -> dict:
     """Every number, bool, string (and null) leaf of a `hil inspect --json` report under its
-    dotted key; lists skipped; the report's own `log` (an absolute path) left to the table's."""
+    dotted key; lists skipped; the report's own `log` (an absolute path) left to the table's.
+    Numbers as Python's int and float (numpy's too: the report of `inspect_log` before JSON)."""
     out: dict = {}
-
-    def walk(node: dict, prefix: str) -> None:
-        for k, v in node.items():
-            key = f"{prefix}{k}"
-            if isinstance(v, dict):
-                walk(v, key + ".")
-            elif isinstance(v, (list, tuple)):
-                continue
-            elif v is None or isinstance(v, (bool, str)):
-                out[key] = v
-            elif isinstance(v, numbers.Integral):
-                out[key] = int(v)
-            elif isinstance(v, numbers.Real):
-                out[key] = float(v)
-
-    walk({k: v for k, v in report.items() if k != "log"}, "")
+    for key, v in dotted.flatten({k: v for k, v in report.items() if k != "log"}).items():
+        if v is None or isinstance(v, (bool, str)):
+            out[key] = v
+        elif isinstance(v, numbers.Integral):
+            out[key] = int(v)
+        elif isinstance(v, numbers.Real):
+            out[key] = float(v)
     for k in CONTRACT:
         out.pop(k, None)
     return out

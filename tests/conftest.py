@@ -118,20 +118,30 @@ def up_log(out, *args: str, timeout: float = 180):
     return Path(r.stdout.strip().splitlines()[-1])
 
 
-def inspect_json(path: str) -> dict:
+def inspect_json(path: str, timeout: float = 120) -> dict:
+    """`hil inspect --json PATH`, which must succeed: the report."""
     r = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", "--json", path], capture_output=True,
-                       text=True, timeout=120)
+                       text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
 
+def one_drive_bus(cfg):
+    """`cfg` with every drive on the `drive` bus: for the tests of a core's logic, which does not
+    depend on the bus plan (tests/test_buses.py tests the plans)."""
+    for j in cfg.joints:
+        j.drive_bus = "drive"
+    return cfg
+
+
 def drive_payloads(path) -> dict[int, list[bytes]]:
-    """The drive bus of a lockstep log, per ID: every payload from the first encoder sample on
+    """The drive buses of a lockstep log, per ID: every payload from the first encoder sample on
     (bring-up heartbeats are paced by the wall clock), heartbeats left out. Two lockstep runs of
     one scenario, seed and data ID give the same."""
     from hil.analysis import load
 
-    drive = load(path).buses["drive"]
+    buses = load(path).buses
+    drive = {fid: fr for bus, by_id in buses.items() if bus.startswith("drive") for fid, fr in by_id.items()}
     t0 = min(fr.t[0] for fid, fr in drive.items() if fid & 0x1F == 0x09)
     return {fid: [bytes(row) for row, t in zip(fr.data, fr.t) if t >= t0 and fid & 0x1F != 0x01]
             for fid, fr in drive.items()}

@@ -87,8 +87,8 @@ def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, no
 
     cfg, _ = config.load("paper-fig15")
     cfg.duration_s = n * T
-    spec = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=not realtime)
-    cc, dc = spec.control, spec.drive
+    spec = BenchSpec.build(cfg, {"*": "udp"}, lockstep=not realtime)
+    cc, dc, sc = spec.control, spec.drive, spec.sim_codec
     t0 = 1_700_000_000_000_000_000
     tk = np.arange(n) * T
     q_c = [q_cmd(tk), 0.2 * np.sin(W * tk), np.full(n, 0.3)]
@@ -102,12 +102,12 @@ def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, no
 
     for k in range(n):
         for j in range(3):
-            add(10 * j, "drive", dc.encoder_estimates(j, float(q[j][k]) * 15.9, 0.1), f"Axis{j}_Get_Encoder_Estimates", k)
+            add(10 * j, spec.drive_bus(j), dc.encoder_estimates(j, float(q[j][k]) * 15.9, 0.1), f"Axis{j}_Get_Encoder_Estimates", k)
         if k % 10 == 0:
             for j in range(3):
-                add(40 + 10 * j, "drive", dc.heartbeat(j, 0, 8), f"Axis{j}_Heartbeat", k)
+                add(40 + 10 * j, spec.drive_bus(j), dc.heartbeat(j, 0, 8), f"Axis{j}_Heartbeat", k)
         for j in range(3):
-            add(100 + 30 * j, "drive", dc.set_input_torque(j, 0.01), f"Axis{j}_Set_Input_Torque", k)
+            add(100 + 30 * j, spec.drive_bus(j), dc.set_input_torque(j, 0.01), f"Axis{j}_Set_Input_Torque", k)
             add(110 + 30 * j, "control", cc.joint_state(j, k, Q=float(q[j][k]), Qd=0.0,
                                                         TauDisHat=float(hat[j][k]), Iq=0.1), f"JointState_J{j}", k)
         for j in range(3):
@@ -115,15 +115,15 @@ def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, no
         for m in cc.grouped("MonitorJoint", k, QCmd=[float(x[k]) for x in q_c], QdCmd=[0.0] * 3):
             add(440, "control", m, "MonitorJoint_G0", k)
         if truth:
-            for m in cc.grouped("SimTruth", k, QTrue=[float(x[k]) for x in q], QdTrue=[0.0] * 3,
+            for m in sc.grouped("SimTruth", k, QTrue=[float(x[k]) for x in q], QdTrue=[0.0] * 3,
                                 TauDis=[float(x[k]) for x in tau]):
-                add(600, "control", m, "SimTruth_G0", k)
-            add(620, "control", cc.encode("SimTick", {"Cycle": k, "Applied": 7}, k), "SimTick", k)
+                add(600, "sim", m, "SimTruth_G0", k)
+            add(620, "sim", sc.encode("SimTick", {"Cycle": k, "Applied": 7}, k), "SimTick", k)
         if k % node_status_every == 0:
             add(700, "control", cc.node_status(0, 1, 1, k, 0, 0, k // node_status_every), "NodeStatus_0", k)
     if edit is not None:
         edit(frames)
-    rec = MCAPRecorder(path, {"control": cc, "drive": dc}, run_metadata(spec), run_attachments(spec))
+    rec = MCAPRecorder(path, spec.codecs, run_metadata(spec), run_attachments(spec))
     for f in sorted(frames, key=lambda f: f["t"]):  # receive order is time order
         f["msg"].timestamp = f["t"] / 1e9
         rec.record(f["bus"], f["msg"])
@@ -148,7 +148,7 @@ def plant_faults(frames: list[dict]) -> None:
     bad.data[3] ^= 0x40  # Q's top byte: +-1073 rad if anyone used it; the E2E CRC now fails
     frames.remove(find(frames, "NodeStatus_0", 30 * node_status_period()))  # a gap of two cycle times
     cfg, _ = config.load("paper-fig15")
-    cc = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}).control
+    cc = BenchSpec.build(cfg, {"*": "udp"}).control
     dup = find(frames, "JointState_J2", 100)
     frames.append({**dup, "t": dup["t"] + 5_000, "msg": cc.joint_state(2, 100, Q=0.3, Qd=0.0, TauDisHat=-2.0, Iq=0.1)})
     a, b = find(frames, "AccRef_J2", 400), find(frames, "AccRef_J2", 401)
@@ -301,13 +301,13 @@ def test_worst_case_bits_as_canbusload():
 def test_load_pct_of_a_known_log(clean):
     _, frames, r = clean
     drive = r["buses"]["drive"]
-    # per cycle 3 encoder estimates (8 bytes, 132 bits) and 3 torques (as long as the DBC lays
-    # them out: 4 bytes are 92 bits, 8 bytes 132); every 10th cycle 3 heartbeats (8 bytes): bits
-    # per 1 ms over 1 Mbit/s
-    assert drive["frames"] == N * 6 + N // 10 * 3
+    # the drive bus carries axes 0 and 1 (axis 2 is on drive1): per cycle 2 encoder estimates
+    # (8 bytes, 132 bits) and 2 torques (as long as the DBC lays them out: 4 bytes are 92 bits,
+    # 8 bytes 132); every 10th cycle 2 heartbeats (8 bytes): bits per 1 ms over 1 Mbit/s
+    assert drive["frames"] == N * 4 + N // 10 * 2 and r["buses"]["drive1"]["frames"] == N * 2 + N // 10
     torque = len(find(frames, "Axis0_Set_Input_Torque", 0)["msg"].data)
-    assert drive["load_pct"] == pytest.approx(100 * (3 * 132 + 3 * frame_bits(torque, False, False, 10**6, None)
-                                                     + 3 * 132 / 10) * 1e3 / 1e6)
+    assert drive["load_pct"] == pytest.approx(100 * (2 * 132 + 2 * frame_bits(torque, False, False, 10**6, None)
+                                                     + 2 * 132 / 10) * 1e3 / 1e6)
     assert drive["messages"]["Axis0_Get_Encoder_Estimates"]["bits_worst"] == 132
     # exact: every frame's own bit stream (the reference), all frames (fewer than the sample)
     bits = [can_bitstream(f["msg"].arbitration_id, bytes(f["msg"].data)).nominal_equivalent(1_000_000, None)

@@ -46,14 +46,15 @@ def test_mcap_layout(runs):
         topics = {c.topic for c in summary.channels.values()}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         atts = {a.name for a in reader.iter_attachments()}
-    assert {"/can/control", "/can/drive", "/hil/events", "/dbc/control/JointState_J0",
-            "/dbc/control/AccRef_J2", "/dbc/control/MonitorJoint_G0", "/dbc/control/SimTruth_G0",
-            "/dbc/drive/Axis1_Set_Input_Torque"} <= topics
+    assert {"/can/control", "/can/drive", "/can/drive1", "/can/sim", "/hil/events", "/dbc/control/JointState_J0",
+            "/dbc/control/AccRef_J2", "/dbc/control/MonitorJoint_G0", "/dbc/sim/SimTruth_G0",
+            "/dbc/drive/Axis1_Set_Input_Torque", "/dbc/drive1/Axis2_Set_Input_Torque"} <= topics
+    assert not {t for t in topics if t.startswith("/dbc/control/Sim") or t.startswith("/dbc/drive/Axis2")}
     run = meta["hil.run"]
     for key in ("versions", "buses", "mode", "period_s", "seed", "config_hash"):
         assert key in run
     assert run["mode"] == "lockstep" and json.loads(run["buses"])["control"]["backend"] == "udp"
-    assert {"control.dbc", "drive.dbc", "config.yaml", "robot.urdf"} <= atts
+    assert {"control.dbc", "drive.dbc", "drive1.dbc", "sim.dbc", "config.yaml", "robot.urdf"} <= atts
     assert summary.statistics.channel_message_counts  # finalized: the summary section exists
     events = [e["event"] for e in rep["events"]]
     assert events[0] == "start" and "bench_complete" in events and events[-1] == "stop"

@@ -62,7 +62,10 @@ def test_decode_round_trip_and_crc_check(cc):
 
 
 def test_sim_truth_is_in_the_extended_sim_range_and_grouped():
-    cc7 = ControlCodec(resolve_control_db(7))
+    from hil.protocol.codec import resolve_sim_db
+
+    cc7 = ControlCodec(resolve_sim_db(7))  # the sim channel's frames, not the control bus's
+    assert not any(m.name.startswith("Sim") for m in resolve_control_db(7).messages)
     frames = cc7.grouped("SimTruth", 3, QTrue=[0.1 * j for j in range(7)], QdTrue=[0.0] * 7,
                          TauDis=[-1.5 * j for j in range(7)])
     assert [m.arbitration_id for m in frames] == [0x1FFF0000, 0x1FFF0001]  # 5 joints a frame

@@ -14,12 +14,14 @@ from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
 from hil.runtime.spec import BenchSpec
 from hil.servo.core import ServoCore, Stage
 
+from tests.conftest import one_drive_bus
+
 T = 1e-3
 
 
 def spec(lockstep: bool = True, **kw) -> BenchSpec:
-    cfg, _ = config.load("paper-fig15")
-    return BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=lockstep, **kw)
+    cfg = one_drive_bus(config.load("paper-fig15")[0])
+    return BenchSpec.build(cfg, {"*": "udp"}, lockstep=lockstep, **kw)
 
 
 def decoded(codec, frames):
@@ -240,7 +242,7 @@ def test_emulator_latches_a_command_that_follows_the_periods_torque():
     for j in sp.cfg.joints[1:]:
         feed(emu, "drive", sp.drive.set_input_torque(j.node_id, 0.1), 1e-3)
     assert emu.k == 1 and not emu.axes[0].torque_enabled
-    tick = dict(decoded(sp.control, [f for f in emu.take() if f[0] == "control"]))["SimTick"]
+    tick = dict(decoded(sp.sim_codec, [f for f in emu.take() if f[0] == "sim"]))["SimTick"]
     assert tick["Applied"] == 0b111  # period 0 ran with every axis that answered it
 
 
@@ -277,10 +279,10 @@ def test_emulator_skip_integrates_missed_periods_and_says_which():
 
 
 def test_emulator_withholds_a_dropped_out_encoder_and_leaves_its_loss_to_the_servo():
-    cfg, _ = config.load("fault-encoder-dropout")
+    cfg = one_drive_bus(config.load("fault-encoder-dropout")[0])
     (f,) = cfg.faults
     cfg.faults = [f.model_copy(update={"at_cycle": 1})]
-    sp = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=True)
+    sp = BenchSpec.build(cfg, {"*": "udp"}, lockstep=True)
     emu = EmulatorCore(sp)
     arm(sp, emu, 0.0)
     emu.take()

@@ -84,7 +84,8 @@ def test_two_benches_started_at_once_never_talk_to_each_other(tmp_path, mode):
 
 
 def test_benches_on_their_own_groups_and_ports_both_complete(tmp_path):
-    other = ["--bus", "control=udp:239.74.163.20:45120", "--bus", "drive=udp:239.74.163.21:45121"]
+    other = ["--bus", "control=udp:239.74.163.20:45120", "--bus", "drive=udp:239.74.163.21:45121",
+             "--bus", "drive1=udp:239.74.163.22:45122", "--bus", "sim=udp:239.74.163.23:45123"]
     runs = _together([[*UP, "--lockstep", "--bus", "udp", "--out", str(tmp_path / "a")],
                       [*UP, "--lockstep", *other, "--out", str(tmp_path / "b")]])
     reports = [assert_clean(r) for r in runs]

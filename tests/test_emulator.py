@@ -24,6 +24,7 @@ from hil.emulator.node import EmulatorNode
 from hil.kinematics import load_model
 from hil.runtime.lifecycle import Clock, Status, StopFlag
 from hil.protocol.cansimple import command_of
+from tests.conftest import one_drive_bus
 
 
 def handle(axis, message: str, signals: dict, now: float | None = None) -> bool:
@@ -36,8 +37,7 @@ Q0 = np.array([0.3, -0.2, 0.9])
 
 
 def base_cfg():
-    cfg, _ = config.load("paper-fig15")
-    return cfg
+    return one_drive_bus(config.load("paper-fig15")[0])
 
 
 def ideal_cfg():
@@ -340,29 +340,29 @@ def test_realtime_emulator_skips_the_cycles_a_stall_took_and_logs_them():
     and the frames on the buses agree (no encoder sample, no SimTick for them)."""
     cfg = base_cfg()
     cfg.duration_s = 12 * cfg.period_s
-    spec = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"})
+    spec = BenchSpec.build(cfg, {"*": "udp"})
     status = io.StringIO()
     # two sleeps a cycle (to the deadline, to mid-period): sleep 12 is cycle 5's second
     node = EmulatorNode(spec, status=Status("emulator", stream=status), clock=SteppedClock(12, 3.2 * cfg.period_s),
                         stop=StopAfterRun(lambda: node.cycle >= cfg.cycles))
-    control, drive = spec.open("control"), spec.open("drive")
+    sim, drive = spec.open("sim"), spec.open("drive")
     try:
         node.configure()
         node.run()
-        frames = {"control": [], "drive": []}
-        for name, bus in (("control", control), ("drive", drive)):
+        frames = {"sim": [], "drive": []}
+        for name, bus in (("sim", sim), ("drive", drive)):
             while (m := bus.recv(timeout=0.0)) is not None:
                 frames[name].append(m)
     finally:
         node.shutdown()
-        control.shutdown()
+        sim.shutdown()
         drive.shutdown()
     events = [json.loads(line) for line in status.getvalue().splitlines()]
     skipped = [e for e in events if e.get("event") == "skipped"]
     assert [(e["cycle"], e["count"]) for e in skipped] == [(6, 2)]
     assert next(e for e in events if e.get("event") == "done")["skipped"] == 2
-    tick_id = spec.control.message("SimTick").frame_id
-    ticks = [int(spec.control.decode(m.arbitration_id, m.data)[1]["Cycle"]) for m in frames["control"]
+    tick_id = spec.sim_codec.message("SimTick").frame_id
+    ticks = [int(spec.sim_codec.decode(m.arbitration_id, m.data)[1]["Cycle"]) for m in frames["sim"]
              if m.arbitration_id == tick_id]
     assert ticks == [k for k in range(cfg.cycles) if k not in (6, 7)]
     enc_id = spec.drive.message(f"Axis{cfg.joints[0].node_id}_Get_Encoder_Estimates").frame_id

@@ -203,7 +203,7 @@ def _rig_main() -> None:
     0 in torque control and axis 1 in velocity control (holding the shoulder), feed both every
     10 ms, stall the emulator, then stop feeding; print what was seen as JSON."""
     cfg, _ = config.load("paper-fig15")
-    drive = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}).buses["drive"]
+    drive = BenchSpec.build(cfg, {"*": "udp"}).buses["drive"]
     result: dict = {"timeout_s": cfg.emulator.drive.watchdog_timeout_s}
     with tempfile.TemporaryFile("w+") as out:
         emu = subprocess.Popen([sys.executable, "-m", "hil.cli", "node", "emulator", "paper-fig15", "--bus", "udp",

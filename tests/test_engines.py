@@ -25,24 +25,30 @@ SIM_TICK = 0x1FFF0100
 HEARTBEAT_CMD = 0x01  # ODrive CANSimple: node_id << 5 | cmd
 
 
+def _is_drive(topic: str) -> bool:
+    return topic.startswith("/can/drive")
+
+
 def _is_heartbeat(topic: str, fid: int) -> bool:
-    if topic == "/can/drive":
+    if _is_drive(topic):
         return fid & 0x1F == HEARTBEAT_CMD
     return NODE_STATUS <= fid < NODE_STATUS + 0x40
 
 
 def per_id(path: str) -> dict[tuple[str, int], list[bytes]]:
+    """Every bus's frames (/can/<bus>: the control buses, the drive buses, the sim channel)."""
     frames = defaultdict(list)
     with open(path, "rb") as fh:
-        for _, ch, msg in make_reader(fh).iter_messages(topics=["/can/control", "/can/drive"], log_time_order=True):
-            d = json.loads(msg.data)
-            frames[(ch.topic, d["id"])].append((msg.log_time, bytes(d["data"])))
-    first = min(t for (topic, fid), f in frames.items() if topic == "/can/drive" and fid & 0x1F == 0x09
+        for _, ch, msg in make_reader(fh).iter_messages(log_time_order=True):
+            if ch.topic.startswith("/can/"):
+                d = json.loads(msg.data)
+                frames[(ch.topic, d["id"])].append((msg.log_time, bytes(d["data"])))
+    first = min(t for (topic, fid), f in frames.items() if _is_drive(topic) and fid & 0x1F == 0x09
                 for t, _ in f)
-    last = frames[("/can/control", SIM_TICK)][-1][0]
+    last = frames[("/can/sim", SIM_TICK)][-1][0]
     out = {}
     for (topic, fid), f in frames.items():
-        if topic == "/can/control" and fid in (NODE_STATUS + NODE_RECORDER, NODE_STATUS + NODE_CONTROLLER):
+        if topic.startswith("/can/control") and fid in (NODE_STATUS + NODE_RECORDER, NODE_STATUS + NODE_CONTROLLER):
             continue
         if _is_heartbeat(topic, fid):
             f = [(t, p) for t, p in f if first <= t <= last]
@@ -62,7 +68,8 @@ def test_inproc_and_processes_give_the_same_frames_per_id(tmp_path, scenario):
     assert set(procs) == set(inproc)
     for key in sorted(procs):
         assert procs[key] == inproc[key], (key, len(procs[key]), len(inproc[key]))
-    assert len(procs[("/can/control", SIM_TICK)]) > 1000  # the run is really there
+    assert len(procs[("/can/sim", SIM_TICK)]) > 1000  # the run is really there
+    assert {t for t, _ in procs} == {"/can/control", "/can/drive", "/can/drive1", "/can/sim"}
 
 
 def _events(path: Path) -> list[dict]:
@@ -114,7 +121,7 @@ def test_inproc_events_are_logged_on_the_frames_clock(tmp_path):
     path = up_log(tmp_path, "fault-bus-off", "--engine", "inproc", timeout=300)
     ticks, events = {}, []
     with open(path, "rb") as fh:
-        for _, ch, msg in make_reader(fh).iter_messages(topics=["/dbc/control/SimTick", "/hil/events"]):
+        for _, ch, msg in make_reader(fh).iter_messages(topics=["/dbc/sim/SimTick", "/hil/events"]):
             if ch.topic == "/hil/events":
                 events.append((msg.log_time, json.loads(msg.data)))
             else:

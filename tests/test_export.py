@@ -34,8 +34,8 @@ from tests.conftest import run_hil, up_log
 
 pytestmark = pytest.mark.multiprocess
 
-IFACE = {"control": "vcan0", "drive": "vcan1"}
-CHAN = {"control": 0, "drive": 1}  # python-can's 0-based channel numbers (written as 1 and 2)
+IFACE = {"control": "vcan0", "drive": "vcan1", "drive1": "vcan2", "sim": "vcansim"}
+CHAN = {"control": 0, "drive": 1, "drive1": 2, "sim": 3}  # python-can's 0-based channel numbers (written as 1..4)
 US = 1e-6
 
 
@@ -50,9 +50,10 @@ def raw(log) -> list[tuple[str, int, dict]]:
     with open(log, "rb") as fh:
         reader = make_reader(fh)
         rows = [(ch.topic[5:], m.log_time, json.loads(m.data))
-                for _s, ch, m in reader.iter_messages(topics=["/can/control", "/can/drive"], log_time_order=True)]
-    # the fixture must exercise both kinds of frame: FD (with > 8 bytes) on control, classic on drive
-    assert {b for b, _, d in rows if d["is_fd"]} == {"control"}
+                for _s, ch, m in reader.iter_messages(log_time_order=True) if ch.topic.startswith("/can/")]
+    # the fixture must exercise both kinds of frame: FD (with > 8 bytes) on control and the sim
+    # channel, classic on the drive buses
+    assert {b for b, _, d in rows} == set(IFACE) and {b for b, _, d in rows if d["is_fd"]} == {"control", "sim"}
     assert any(len(d["data"]) > 8 for _, _, d in rows)
     assert any(b == "drive" and not d["is_fd"] for b, _, d in rows)
     assert all(d["dlc"] == len(d["data"]) for _, _, d in rows)
@@ -95,24 +96,24 @@ def test_candump(exported, raw):
         assert abs(m.timestamp - t / 1e9) <= US
     lines = exported["candump"].read_text().splitlines()
     assert len(lines) == len(raw)
-    fd_line = re.compile(r"^\((\d{10}\.\d{6})\) vcan0 ([0-9A-F]{3}|[0-9A-F]{8})##1([0-9A-F]{2})*( [RT])?$")
-    classic_line = re.compile(r"^\((\d{10}\.\d{6})\) vcan1 ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]{2}){0,8}( [RT])?$")
+    fd_line = re.compile(r"^\((\d{10}\.\d{6})\) (\w+) ([0-9A-F]{3}|[0-9A-F]{8})##1([0-9A-F]{2})*( [RT])?$")
+    classic_line = re.compile(r"^\((\d{10}\.\d{6})\) (\w+) ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]{2}){0,8}( [RT])?$")
     assert any(d["is_extended"] for _b, _t, d in raw)  # the bench's extended frames: 8 hex digits
     for ln, (bus, t, d) in zip(lines, raw):
         m = (fd_line if d["is_fd"] else classic_line).match(ln)
         assert m, ln
-        assert m.group(1) == f"{t / 1e9:f}"  # 1 us, as candump prints it
-        assert int(m.group(2), 16) == d["id"] and len(m.group(2)) == (8 if d["is_extended"] else 3)
+        assert m.group(1) == f"{t / 1e9:f}" and m.group(2) == IFACE[bus]  # 1 us, as candump prints it
+        assert int(m.group(3), 16) == d["id"] and len(m.group(3)) == (8 if d["is_extended"] else 3)
         assert ln.split()[2].split("#")[-1].removeprefix("1" if d["is_fd"] else "") == bytes(d["data"]).hex().upper()
 
 
 @pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils' log2asc is not installed")
 def test_candump_accepted_by_can_utils(exported, raw, tmp_path):
     out = tmp_path / "l2a.asc"
-    r = subprocess.run(["log2asc", "-I", str(exported["candump"]), "-O", str(out), "vcan0", "vcan1"],
+    r = subprocess.run(["log2asc", "-I", str(exported["candump"]), "-O", str(out), *IFACE.values()],
                        capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 0, r.stderr
-    msgs = read("asc", out)  # log2asc numbers the interfaces in argument order: vcan0 -> 1, vcan1 -> 2
+    msgs = read("asc", out)  # log2asc numbers the interfaces in argument order: vcan0 -> 1, vcan1 -> 2, ...
     assert_frames(msgs, raw, channel=CHAN)
     t0 = raw[0][1]
     for m, (_b, t, _d) in zip(msgs, raw):
@@ -205,7 +206,12 @@ def test_log_cut_short(log, raw, tmp_path):
 
 def test_interface_names():
     assert interface_names({"control": {"backend": "udp", "channel": "239.74.163.10"},
-                            "drive": {"backend": "udp", "channel": "239.74.163.11"}}) == IFACE
+                            "drive": {"backend": "udp", "channel": "239.74.163.11"},
+                            "drive1": {"backend": "udp", "channel": "239.74.163.12"},
+                            "sim": {"backend": "udp", "channel": "239.74.163.9"}}) == IFACE
+    # a further bus gets the next vcan the others leave free
+    assert interface_names({"control": {"backend": "udp"}, "drive2": {"backend": "udp"},
+                            "drive3": {"backend": "socketcan", "channel": "vcan3"}})["drive2"] == "vcan4"
     assert interface_names({"control": {"backend": "socketcan", "channel": "can3"},
                             "drive": {"backend": "socketcan", "channel": "vcan7"}}) == {"control": "can3",
                                                                                          "drive": "vcan7"}

@@ -11,13 +11,14 @@ from hil.emulator.core import EmulatorCore
 from hil.errors import ConfigError, DecodeError
 from hil.runtime.faults import BABBLE_ID, FaultPlan
 from hil.runtime.spec import BenchSpec
+from tests.conftest import one_drive_bus
 
 
 def spec_with(faults: list[dict], **kw) -> BenchSpec:
-    cfg, _ = config.load("paper-fig15")
+    cfg = one_drive_bus(config.load("paper-fig15")[0])
     data = cfg.model_dump()
     data["faults"] = faults
-    return BenchSpec.build(config.from_dict(data), {"control": "udp", "drive": "udp"}, lockstep=True, **kw)
+    return BenchSpec.build(config.from_dict(data), {"*": "udp"}, lockstep=True, **kw)
 
 
 def acc_refs(sp, n, start=0):

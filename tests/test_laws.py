@@ -4,10 +4,7 @@ frame from the DBC file, and whole in-process runs, where the laws' physics show
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 
 import cantools
 import numpy as np
@@ -22,6 +19,7 @@ from hil.controller.core import ControllerCore
 from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.kinematics import Kinematics, load_model
 from hil.runtime.spec import BenchSpec
+from tests.conftest import inspect_json, up_log
 from tests.test_cores import decoded, encoder, feed, joint_state_out, running_servo
 
 T = 1e-3
@@ -83,7 +81,7 @@ def test_the_torque_ref_frame_as_the_dbc_file_defines_it():
     msg = db.get_message_by_name("TorqueRef")
     assert msg.is_fd and msg.length == 8
     assert [s.name for s in msg.signals][-2:] == ["Counter", "CRC"]
-    sp = BenchSpec.build(cfg_with("computed_torque"), {"control": "udp", "drive": "udp"}, lockstep=True)
+    sp = BenchSpec.build(cfg_with("computed_torque"), {"*": "udp"}, lockstep=True)
     m = sp.control.torque_ref(2, -12.3456, counter=9)
     assert m.arbitration_id == msg.frame_id + 2  # per-joint copies at ID + joint
     sig = msg.decode(bytes(m.data))
@@ -121,7 +119,7 @@ def test_pass_through_holds_on_the_dob_loop_when_torques_go_stale():
 
 
 def test_a_torque_law_servo_listens_to_torque_ref_only():
-    sp = BenchSpec.build(cfg_with("computed_torque"), {"control": "udp", "drive": "udp"}, lockstep=True)
+    sp = BenchSpec.build(cfg_with("computed_torque"), {"*": "udp"}, lockstep=True)
     s, t = running_servo(sp)
     feed(s, "drive", encoder(sp, 0), t + T)
     joint_state_out(sp, s)
@@ -139,7 +137,7 @@ def test_a_torque_law_servo_listens_to_torque_ref_only():
 
 
 def test_a_torque_law_controller_sends_torque_ref():
-    sp = BenchSpec.build(cfg_with("pd_gravity"), {"control": "udp", "drive": "udp"}, lockstep=True)
+    sp = BenchSpec.build(cfg_with("pd_gravity"), {"*": "udp"}, lockstep=True)
     c = ControllerCore(sp)
     for j in range(3):
         feed(c, "control", sp.control.joint_state(j, 0, Q=0.0, Qd=0.0), 0.001)
@@ -148,15 +146,13 @@ def test_a_torque_law_controller_sends_torque_ref():
 
 
 # ------------------------------------------------------------------ whole runs
-def run(tmp_path, law: str, *extra: str, scenario: str = "paper-fig15") -> dict:
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "up", scenario, "--engine", "inproc", "--law", law,
-                        "--duration", "1.8", "--out", str(tmp_path), "-q", *extra],
-                       capture_output=True, text=True, timeout=300)
-    log = r.stdout.strip().splitlines()[-1]
-    j = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", "--json", log],
-                       capture_output=True, text=True, timeout=300)
-    assert j.returncode == 0, j.stderr
-    return json.loads(j.stdout)
+def run(out, law: str, *extra: str, scenario: str = "paper-fig15", duration: float | None = 1.8) -> dict:
+    """`hil up SCENARIO --law LAW` on the in-process engine for `duration` seconds (None: the
+    scenario's own): the `hil inspect --json` report of its log."""
+    args = (scenario, "--engine", "inproc", "--law", law, "-q", *extra)
+    if duration is not None:
+        args += ("--duration", str(duration))
+    return inspect_json(str(up_log(out, *args, timeout=300)), timeout=300)
 
 
 def ideal_plant(tmp_path) -> str:
@@ -195,8 +191,6 @@ def test_the_laws_on_the_bench(tmp_path):
 def test_a_torque_law_on_real_processes_matches_the_in_process_engine(tmp_path):
     """Servo and controller processes on the udp bus, in lockstep: the same deviation, to the
     digit, as the in-process engine's (one law, one set of frames, two runners)."""
-    from tests.conftest import inspect_json, up_log
-
     args = ("paper-fig15", "--lockstep", "--law", "computed_torque", "--duration", "0.6", "--data-id", "0x0BB0")
     procs = inspect_json(str(up_log(tmp_path / "p", *args, "--bus", "udp")))
     inproc = inspect_json(str(up_log(tmp_path / "i", *args, "--engine", "inproc")))
@@ -208,14 +202,7 @@ def test_a_torque_law_on_real_processes_matches_the_in_process_engine(tmp_path):
 def eq17(tmp_path_factory) -> dict:
     """paper-eq17's report under the DOB and under two baselines."""
     out = tmp_path_factory.mktemp("eq17")
-
-    def report(law: str) -> dict:
-        r = subprocess.run([sys.executable, "-m", "hil.cli", "up", "paper-eq17", "--engine", "inproc", "--law", law,
-                            "--out", str(out), "-q"], capture_output=True, text=True, timeout=300)
-        j = subprocess.run([sys.executable, "-m", "hil.cli", "inspect", "--json", r.stdout.strip().splitlines()[-1]],
-                           capture_output=True, text=True, timeout=300)
-        return json.loads(j.stdout)
-    return {law: report(law) for law in ("dob", "pd", "computed_torque")}
+    return {law: run(out, law, scenario="paper-eq17", duration=None) for law in ("dob", "pd", "computed_torque")}
 
 
 @pytest.mark.parametrize("law", ["pd", "computed_torque"])

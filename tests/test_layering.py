@@ -62,7 +62,7 @@ def test_every_core_keeps_the_core_contract():
     from hil.servo.core import ServoCore
 
     cfg, _ = config.load("paper-fig15")
-    sp = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"}, lockstep=True)
+    sp = BenchSpec.build(cfg, {"*": "udp"}, lockstep=True)
     for core in (ServoCore(sp, 0), ControllerCore(sp), EmulatorCore(sp)):
         assert isinstance(core, Core), type(core).__name__
-        assert set(core.subscriptions) <= {"control", "drive"} and all(core.subscriptions.values())
+        assert set(core.subscriptions) <= set(sp.buses) and all(core.subscriptions.values())

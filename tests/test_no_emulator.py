@@ -47,7 +47,8 @@ def runs(tmp_path_factory):
 def _drive_frames(out: Path, name: str) -> dict[int, list[bytes]]:
     path = (out / f"{name}.out").read_text().strip().splitlines()[-1]
     log = load_log(Path(path))
-    return {fid: [bytes(row) for row in fr.data] for fid, fr in log.buses.get("drive", {}).items()}
+    return {fid: [bytes(row) for row in fr.data] for bus, by_id in log.buses.items() if bus.startswith("drive")
+            for fid, fr in by_id.items()}
 
 
 def test_armed_run_against_external_drives_is_clean(runs):

@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.multiprocess,
                                  "must share a private network namespace")]
 
 CFG, _ = config.load("paper-fig15")
-DRIVE = BenchSpec.build(CFG, {"control": "udp", "drive": "udp"}).buses["drive"]  # its group and port
+DRIVE = BenchSpec.build(CFG, {"*": "udp"}).buses["drive"]  # its group and port
 CLIENT = Path(__file__).with_name("odrive_client.py")
 
 SCRIPT = textwrap.dedent("""

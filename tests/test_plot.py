@@ -84,12 +84,12 @@ def test_missing_control_dbc_keeps_the_bus_load(log_path, tmp_path):
 
 def test_no_simtruth_skips_only_the_dob_figure(log, tmp_path):
     rd = RunData.from_log(log)
-    truth = rd.dbs["control"].get_message_by_name("SimTruth_G0").frame_id
-    saved = log.buses["control"].pop(truth)
+    truth = rd.dbs["sim"].get_message_by_name("SimTruth_G0").frame_id
+    saved = log.buses["sim"].pop(truth)
     try:
         paths, skipped = render(log, tmp_path)
     finally:
-        log.buses["control"][truth] = saved
+        log.buses["sim"][truth] = saved
     assert not any(p.name.endswith("-dob.png") for p in paths)
     assert any(p.name.endswith("-joints.png") for p in paths)
     assert any("SimTruth" in s and "ground truth" in s for s in skipped)

@@ -18,7 +18,7 @@ def test_every_event_written_at_once_is_recorded(tmp_path):
     one poll. A buffered readline() would take one and leave the rest where select() never
     reports them."""
     cfg, _ = config.load("paper-fig15")
-    spec = BenchSpec.build(cfg, {"control": "udp", "drive": "udp"})
+    spec = BenchSpec.build(cfg, {"*": "udp"})
     r, w = os.pipe()
     events_in = os.fdopen(r, "r")
     node = RecorderNode(spec, tmp_path / "run.mcap", events_in=events_in,

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from hil.sweep import flatten
 from hil.tools.report_html import expand_columns, figure_key, fmt, fmt_text, run_html, sweep_html
 from tests.conftest import Bench, hil_argv, up_log
 
@@ -256,18 +257,6 @@ def test_what_comes_from_the_log_is_escaped(runs):
 
 
 # ------------------------------------------------------------------ a sweep
-def flatten(d, prefix: str = "") -> dict[str, object]:
-    """A `hil inspect --json` report's leaves as dotted keys (lists left out, as too wide for a table)."""
-    out: dict[str, object] = {}
-    for k, v in d.items():
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, dict):
-            out.update(flatten(v, key))
-        elif not isinstance(v, list):
-            out[key] = v
-    return out
-
-
 @pytest.fixture(scope="module")
 def sweep(runs) -> dict:
     """A sweep directory as `hil sweep` writes one, from the two runs: dob in [true, false]."""

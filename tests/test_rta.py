@@ -215,9 +215,19 @@ def test_simulation_never_exceeds_the_analysis():
 
 
 # --------------------------------------------------------------- the bench's own buses
-FIG15_DRIVE = {f"Axis{n}_{m}" for n in range(3) for m in ("Heartbeat", "Get_Encoder_Estimates", "Set_Input_Torque")}
+def axes(*nodes: int) -> set[str]:
+    return {f"Axis{n}_{m}" for n in nodes for m in ("Heartbeat", "Get_Encoder_Estimates", "Set_Input_Torque")}
+
+
+FIG15_DRIVE, FIG15_DRIVE1 = axes(0, 1), axes(2)  # two drives a bus
 FIG15_CONTROL = ({f"{m}_J{j}" for m in ("JointState", "AccRef") for j in range(3)} | {"MonitorJoint_G0"}
-                 | {f"NodeStatus_{n}" for n in (0, 1, 2, 3, 33)} | {"SimTruth_G0", "SimTick"})
+                 | {f"NodeStatus_{n}" for n in (0, 1, 2, 3, 33)})  # the sim frames are on the sim channel
+ONE_DRIVE_BUS = """extends: paper-fig15
+joints:
+  - {name: base_yaw, node_id: 0, J_n: 1.2, tau_max: 60.0}
+  - {name: shoulder, node_id: 1, J_n: 1.5, tau_max: 80.0}
+  - {name: elbow, node_id: 2, J_n: 0.6, tau_max: 40.0}
+"""  # all three drives on `drive`: more than a 1 Mbit/s bus carries at 1 kHz
 
 
 @pytest.fixture(scope="module")
@@ -226,28 +236,35 @@ def fig15_spec():
     from hil.runtime.spec import BenchSpec
 
     cfg, _ = config.load("paper-fig15")
-    return BenchSpec.build(cfg, {"control": "udp", "drive": "udp"})
+    return BenchSpec.build(cfg, {"*": "udp"})
 
 
-def test_fig15_frame_sets_from_the_spec(fig15_spec):
+def test_fig15_frame_sets_from_the_spec(fig15_spec, tmp_path):
+    from hil import config
+    from hil.runtime.spec import BenchSpec
+
     sets = frames_from_spec(fig15_spec)
-    drive, control = sets["drive"], sets["control"]
-    assert {f.name for f in drive.frames} == FIG15_DRIVE
+    assert set(sets) == {"control", "drive", "drive1"}  # the real buses: not the sim channel
+    drive, drive1, control = sets["drive"], sets["drive1"], sets["control"]
+    assert {f.name for f in drive.frames} == FIG15_DRIVE and {f.name for f in drive1.frames} == FIG15_DRIVE1
     assert {f.name for f in control.frames} == FIG15_CONTROL
-    T = {f.name: f.T_s for f in drive.frames + control.frames}
-    assert T["Axis0_Set_Input_Torque"] == T["JointState_J2"] == T["SimTick"] == MS
+    T = {f.name: f.T_s for f in drive.frames + drive1.frames + control.frames}
+    assert T["Axis0_Set_Input_Torque"] == T["JointState_J2"] == T["Axis2_Get_Encoder_Estimates"] == MS
     assert T["Axis1_Heartbeat"] == T["NodeStatus_2"] == T["NodeStatus_33"] == 10 * MS
-    assert {f.name for f in control.frames if f.sim_only} == {"SimTruth_G0", "SimTick"}
+    assert not any(f.sim_only for f in control.frames)
     assert all(f.fd and f.brs for f in control.frames) and not any(f.fd for f in drive.frames)
     assert drive.extra_blocking_s == F(135, 10 ** 6)  # an 8-byte CANSimple command at any time
-    r = analyse_set(drive)
-    # 9 frames per 10 ms ... 6 every cycle + 3 heartbeats every 10th, 135 bits each at 1 Mbit/s
+    # per 10 ms: 4 frames every cycle + 2 heartbeats every 10th, 135 bits each at 1 Mbit/s
+    assert analyse_set(drive).utilization == pytest.approx((4 + 0.2) * 135e-6 / 1e-3)
+    assert analyse_set(drive1).utilization == pytest.approx((2 + 0.1) * 135e-6 / 1e-3)
+    assert all(analyse_set(s).schedulable for s in sets.values())
+    # all three drives on one bus: 6 frames every cycle + 3 heartbeats every 10th; all frames of a
+    # cycle queued at once (the critical instant), the last axis's come too late
+    (tmp_path / "one.yaml").write_text(ONE_DRIVE_BUS)
+    one = frames_from_spec(BenchSpec.build(config.load(str(tmp_path / "one.yaml"))[0], {"*": "udp"}))
+    r = analyse_set(one["drive"])
     assert r.utilization == pytest.approx((6 + 0.3) * 135e-6 / 1e-3)
-    # all frames of a cycle queued at once (the critical instant), the last axis's come too late
     assert not r.schedulable and not r.frame("Axis2_Set_Input_Torque").ok and r.frame("Axis0_Heartbeat").ok
-    c = analyse_set(control)
-    assert not c.schedulable and c.schedulable_without_sim
-    assert {f.name for f in c.frames if not f.ok} <= {"SimTruth_G0", "SimTick"}
 
 
 def test_fig15_inspect_reports_rta(tmp_path, fig15_spec):
@@ -256,22 +273,24 @@ def test_fig15_inspect_reports_rta(tmp_path, fig15_spec):
     for the 3-bit intermission the RTA counts and canbusload does not: 135 against 132 bits a frame
     (2.3 %). The load counts the frames in the run's bench time, which are the periodic set."""
     log = up_log(tmp_path, "paper-fig15", "--engine", "inproc", "--duration", "0.5", "-q")
-    buses = inspect_json(str(log))["buses"]
+    rep = inspect_json(str(log))
+    buses = rep["buses"]
     drive, control = buses["drive"], buses["control"]
+    assert set(buses) == {"control", "drive", "drive1"} and rep["sim"]["frames"] > 0  # the sim channel apart
     u, load = drive["rta"]["utilization"], drive["load_pct"] / 100
     assert abs(u - load) <= 0.03
     assert u * 132 / 135 == pytest.approx(load, abs=0.002)
     assert drive["rta"]["basis"] == "Davis et al. 2007 revised RTA, worst-case stuffing"
-    assert set(drive["rta"]["frames"]) == FIG15_DRIVE
+    assert set(drive["rta"]["frames"]) == FIG15_DRIVE and set(buses["drive1"]["rta"]["frames"]) == FIG15_DRIVE1
     # one entry per resolved control message the run sent (every control frame of the log)
     sent = {name for name, fig in control["messages"].items() if fig["frames"] and " " not in name}
     assert set(control["rta"]["frames"]) == sent == FIG15_CONTROL
-    e = control["rta"]["frames"]["SimTruth_G0"]
-    assert e["id"] == "0x1FFF0000" and e["sim_only"] and e["T_ms"] == 1.0 and e["D_ms"] == 1.0
-    assert control["rta"]["frames"]["AccRef_J0"]["id"] == "0x100"
+    e = control["rta"]["frames"]["AccRef_J0"]
+    assert e["id"] == "0x100" and not e["sim_only"] and e["T_ms"] == 1.0 and e["D_ms"] == 1.0
+    assert all(b["rta"]["frames_late"] == 0 for b in buses.values())
     # the log gives the same analysis as the spec of the same scenario
     spec = {bus: analyse_set(s) for bus, s in frames_from_spec(fig15_spec).items()}
-    for bus in ("control", "drive"):
+    for bus in ("control", "drive", "drive1"):
         got = buses[bus]["rta"]
         assert got["schedulable"] == spec[bus].schedulable
         assert got["schedulable_without_sim"] == spec[bus].schedulable_without_sim
@@ -281,22 +300,39 @@ def test_fig15_inspect_reports_rta(tmp_path, fig15_spec):
             assert got["frames"][f.name]["C_us"] == pytest.approx(float(f.C) * 1e6, abs=1e-3)
 
 
-def test_hil_up_says_when_the_worst_case_cannot_carry_its_bus_plan(tmp_path):
-    """Before it runs, `hil up` names each bus whose frame set misses its deadlines in the
-    worst case (the udp backend has no wire timing, so no run shows it), and none that fits."""
+def test_hil_up_refuses_a_bus_plan_the_worst_case_cannot_carry(tmp_path):
+    """Before it runs, `hil up` refuses a plan whose frame set misses its deadlines in the worst
+    case (the udp backend has no wire timing, so no run would show it), in one line naming each
+    bus, its frames at fault and the remedies; `--force` runs it, with one warning a bus. A plan
+    that fits runs without a word."""
     import subprocess
     import sys
 
-    def up(scenario: str, *extra: str) -> str:
-        r = subprocess.run([sys.executable, "-m", "hil.cli", "up", scenario, "--engine", "inproc", "--duration", "0.05",
-                            "--out", str(tmp_path), *extra], capture_output=True, text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        return r.stderr
+    from hil import config
+    from hil.runtime.spec import BenchSpec
 
-    err = up("paper-fig15")
-    assert "hil: warning: drive bus, worst case (RTA): NOT schedulable" in err
-    assert "Axis2_Set_Input_Torque R 2.02 ms > D 1 ms" in err and "buses.drive.rta" in err
-    assert "warning" not in up("paper-fig15", "-q")
+    def up(scenario: str, *extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "hil.cli", "up", scenario, "--engine", "inproc", "--duration",
+                               "0.05", "--out", str(tmp_path), *extra], capture_output=True, text=True, timeout=300)
+
+    one = tmp_path / "one.yaml"
+    one.write_text(ONE_DRIVE_BUS)
+    r = up(str(one))
+    assert r.returncode == 2 and len(r.stderr.splitlines()) == 1 and not r.stdout, r.stderr
+    err = r.stderr
+    assert err.startswith("hil: error: the bus plan cannot meet its deadlines: drive bus, worst case (RTA): NOT "
+                          "schedulable") and "Axis2_Set_Input_Torque R 2.02 ms > D 1 ms" in err
+    assert "joints[].drive_bus" in err and err.rstrip().endswith("--force runs it anyway")
+    forced = up(str(one), "--force")
+    assert forced.returncode == 0 and "hil: warning: drive bus, worst case (RTA): NOT schedulable" in forced.stderr
+    assert "buses.drive.rta" in forced.stderr
+    assert "warning" not in up(str(one), "--force", "-q").stderr
+    fits = up("paper-fig15")  # two drives a bus
+    assert fits.returncode == 0 and "warning" not in fits.stderr
+    summary = next(ln for ln in fits.stderr.splitlines() if ln.startswith("hil: buses, worst case (RTA): "))
+    want = {bus: analyse_set(s) for bus, s in frames_from_spec(BenchSpec.build(
+        config.load("paper-fig15")[0], {"*": "udp"})).items()}
+    assert summary.split(": ", 2)[2] == ", ".join(f"{b} {100 * r.utilization:.0f} % schedulable" for b, r in want.items())
     slow = tmp_path / "slow.yaml"
-    slow.write_text("extends: paper-fig15\nperiod_s: 0.002\nemulator: {substeps: 8}\n")  # 2 ms: the frames fit
-    assert "warning" not in up(str(slow))
+    slow.write_text(ONE_DRIVE_BUS + "period_s: 0.002\nemulator: {substeps: 8}\n")  # 2 ms: the frames fit
+    assert up(str(slow)).returncode == 0

@@ -159,6 +159,14 @@ def test_scenario_passes_its_limits(inproc_logs, name):
     assert all(s["saturated"] == 0 for s in report["servo"].values())  # inside UR5's torques
     if cfg.control.space == "task":
         assert report["deviation"]["task"]["singular_cycles"] == 0
+    # buses a robot could have: several drive and control buses, each within 80 % worst case and
+    # its response-time analysis (the scenario's default limits say so too: bus_limits)
+    buses = report["buses"]
+    assert sum(b.startswith("drive") for b in buses) == cfg.n_joints // 2 and \
+        sum(b.startswith("control") for b in buses) >= 2
+    assert all(b["load_pct"] <= 80 and b["rta"]["schedulable"] and b["rta"]["frames_late"] == 0
+               for b in buses.values()), {n: (b["load_pct"], b["rta"]["schedulable"]) for n, b in buses.items()}
+    assert {lim["key"] for lim in report["run"]["limits"]} >= {"buses.*.load_pct", "buses.*.rta.frames_late"}
 
 
 def joint_q(path) -> np.ndarray:
@@ -200,12 +208,15 @@ def test_scale12_task_holds_the_other_arm(inproc_logs):
     assert left > 0.3 and right < 1e-3, (left, right)
 
 
-# --------------------------------------------------------- one multi-process run
+# --------------------------------------------------------- the multi-process runs
 @pytest.mark.multiprocess
-def test_scale6_joint_on_real_processes(tmp_path, inproc_logs):
-    """Six servo processes, the controller, the emulator and the recorder on the udp bus, in
-    lockstep: the limits pass, and the deviation is the in-process engine's to the digit."""
-    procs = inspect_json(str(up_log(tmp_path, "scale6-joint", "--lockstep", "--bus", "udp", "--check")))
-    inproc = inspect_json(str(inproc_logs("scale6-joint")))
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_scale_scenario_on_real_processes(tmp_path, inproc_logs, name):
+    """A servo process a joint, the controller, the emulator and the recorder on their udp buses
+    (up to nine), in lockstep: the limits pass, and the deviation is the in-process engine's to
+    the digit."""
+    procs = inspect_json(str(up_log(tmp_path, name, "--lockstep", "--bus", "udp", "--check", timeout=600)))
+    inproc = inspect_json(str(inproc_logs(name)))
+    assert set(procs["buses"]) == set(inproc["buses"])
     assert procs["frames"]["lost"] == 0 and procs["frames"]["corrupt"] == 0
     assert procs["deviation"]["joint"] == inproc["deviation"]["joint"]

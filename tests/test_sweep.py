@@ -15,6 +15,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+from hil.sweep import flatten  # `hil inspect --json` as the table's contract flattens it
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ,
        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
@@ -24,20 +26,6 @@ CONTRACT = ["run", "status", "error", "log", "seed"]
 def hil(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, env=ENV,
                           timeout=timeout, cwd=ROOT, check=False)
-
-
-def leaves(report: dict) -> dict:
-    """`hil inspect --json` flattened as the table's contract says: dotted keys, lists skipped."""
-    out = {}
-
-    def walk(node: dict, prefix: str) -> None:
-        for k, v in node.items():
-            if isinstance(v, dict):
-                walk(v, f"{prefix}{k}.")
-            elif not isinstance(v, list):
-                out[f"{prefix}{k}"] = v
-    walk({k: v for k, v in report.items() if k != "log"}, "")
-    return out
 
 
 def csv_equal(cell: str, value) -> bool:
@@ -83,7 +71,7 @@ def test_sweep_grid_rows_are_inspect_of_each_log(tmp_path):
     for row, prow in zip(rows[:2], prows[:2]):  # the figures are `hil inspect --json` of the row's log
         ins = hil("inspect", "--json", str(out / row["log"]))
         assert ins.returncode == 0, ins.stderr
-        rep = leaves(json.loads(ins.stdout))
+        rep = flatten(json.loads(ins.stdout))
         figures = [c for c in header if c not in CONTRACT and not c.startswith("set.")]
         assert set(rep) <= set(figures)  # every leaf; the others are other runs' (a pd run has no DOB lag)
         assert all(row[k] == "" and prow[k] is None for k in set(figures) - set(rep))
@@ -196,7 +184,7 @@ def test_paper_compare_measures_the_dob_against_its_baselines(tmp_path):
     grid = {(float(x["set.emulator.payload.mass"]), x["set.control.law"]): x for x in rows}
     assert len(rows) == 16 and {law for _, law in grid} == {"dob", "pd", "pd_gravity", "computed_torque"}
     for x in rows:
-        report = leaves(inspect_log(out / x["log"]))  # what `hil inspect --json` computes from the log
+        report = flatten(inspect_log(out / x["log"]))  # what `hil inspect --json` computes from the log
         assert report["run.law"] == x["run.law"] == x["set.control.law"]
         dev = {k: v for k, v in report.items() if k.startswith("deviation.")}
         assert dev and all(csv_equal(x[k], v) for k, v in dev.items())

@@ -8,32 +8,43 @@
 - `timing`: period, latencies, deadline misses, cycle times; `dob`: the DOB against G(s);
 - `deviation`: joint and task-space tracking; `report`: `inspect_log`; `text`: `render_text`.
 
-Reading the file is `hil.logfile`'s. The names below are this package's public surface.
+Reading the file is `hil.logfile`'s. The names below are this package's public surface. They
+are resolved on first use (PEP 562), so importing one submodule (`hil up` imports
+`hil.analysis.rta`) loads that submodule's own imports only, not every step and reader.
 """
 
-from hil.analysis.busload import (
-                                  STUFF_SAMPLE,
-                                  CanBits,
-                                  can_bitstream,
-                                  fd_wire_length,
-                                  frame_bits,
-                                  frame_bits_exact,
-                                  stuff_bits_exact,
-)
-from hil.analysis.decode import Signals, decode_all, decode_signal, group_slot, slot_signals
-from hil.analysis.dob import dob_vs_g, first_order, xcorr_lag
-from hil.analysis.integrity import counter_check, crc_ok, sequence_check
-from hil.analysis.pairing import WINDOW_S, CycleClock, by_cycle, first_of_each, paired, paired_cycles, unwrap
-from hil.analysis.report import inspect_log, report
-from hil.analysis.text import render_text
-from hil.analysis.timing import CycleTimes, _median, _stats_ms, cycle_time_violations
-from hil.analysis.view import LogView
-from hil.logfile import Frames, Log, load
-from hil.logfile.reader import _load_stream, _summary
+from __future__ import annotations
 
-__all__ = ["STUFF_SAMPLE", "WINDOW_S", "CanBits", "CycleClock", "CycleTimes", "Frames", "Log", "LogView",
-           "Signals", "_load_stream", "_median", "_stats_ms", "_summary", "by_cycle", "can_bitstream",
-           "counter_check", "crc_ok", "cycle_time_violations", "decode_all", "decode_signal", "dob_vs_g",
-           "fd_wire_length", "first_of_each", "first_order", "frame_bits", "frame_bits_exact", "group_slot",
-           "inspect_log", "load", "paired", "paired_cycles", "render_text", "report", "sequence_check",
-           "slot_signals", "stuff_bits_exact", "unwrap", "xcorr_lag"]
+import importlib
+
+_SOURCES = {  # submodule -> the public names it provides here
+    "hil.analysis.busload": ("STUFF_SAMPLE", "CanBits", "can_bitstream", "fd_wire_length", "frame_bits",
+                             "frame_bits_exact", "stuff_bits_exact"),
+    "hil.analysis.decode": ("Signals", "decode_all", "decode_signal", "group_slot", "slot_signals"),
+    "hil.analysis.dob": ("dob_vs_g", "first_order", "xcorr_lag"),
+    "hil.analysis.integrity": ("counter_check", "crc_ok", "sequence_check"),
+    "hil.analysis.pairing": ("WINDOW_S", "CycleClock", "by_cycle", "first_of_each", "paired", "paired_cycles",
+                             "unwrap"),
+    "hil.analysis.report": ("inspect_log",),
+    "hil.analysis.text": ("render_text",),
+    "hil.analysis.timing": ("CycleTimes", "_median", "_stats_ms", "cycle_time_violations"),
+    "hil.analysis.view": ("LogView",),
+    "hil.logfile": ("Frames", "Log", "load"),
+    "hil.logfile.reader": ("_load_stream", "_summary"),
+}
+_SOURCE_OF = {name: mod for mod, names in _SOURCES.items() for name in names}
+
+__all__ = sorted(_SOURCE_OF)
+
+
+def __getattr__(name: str):
+    mod = _SOURCE_OF.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(mod), name)
+    globals()[name] = value  # resolved once; later look-ups are plain attributes
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -81,6 +81,7 @@ def _stop_figures(view, nodes: list[int], names: list[str]) -> dict | None:
     t_detect = int(stop["t_detect_ns"])
     onset = None
     for bus, name in _sent_by(view, stop["fault_node"], nodes):
+        bus = view.where(bus, name)
         m = view.message(bus, name)
         fr = view.frames(bus, m.frame_id) if m is not None else None
         if fr is not None and len(fr.t):

@@ -83,13 +83,12 @@ def integrity(view) -> tuple[dict[str, dict], dict[str, int]]:
     leaves a gap among the good ones. NodeStatus counts heartbeats, not cycles: not checked."""
     per_msg: dict[str, dict] = {}
     totals = {"lost": 0, "duplicated": 0, "out_of_order": 0, "corrupt": 0}
-    db = view.dbs.get("control")
-    for m in db.messages if db is not None else []:
-        fr = view.frames("control", m.frame_id)
+    for bus, m in ((bus, m) for bus in view.e2e_buses for m in view.dbs[bus].messages):
+        fr = view.frames(bus, m.frame_id)
         if fr is None:
             continue
-        ok = view.crc_mask(m)
-        d = view.decoded("control", m.name)
+        ok = view.crc_mask(m, bus)
+        d = view.decoded(bus, m.name)
         has_counter = any(s.name == "Counter" for s in m.signals)
         seq = d[1].cycle if d is not None and has_counter else np.array([], np.int64)
         c = sequence_check(seq) if not m.name.startswith("NodeStatus") else \
@@ -97,7 +96,7 @@ def integrity(view) -> tuple[dict[str, dict], dict[str, int]]:
         c["corrupt"] = int(np.sum(~ok))
         c["lost"] = max(0, c["lost"] - c["corrupt"])
         c["frames"] = int(len(fr.t))
-        c["malformed"] = view.odd_frames.get("control", {}).get("malformed", {}).get(m.name, 0)
+        c["malformed"] = view.odd_frames.get(bus, {}).get("malformed", {}).get(m.name, 0)
         per_msg[m.name] = c
         for k in totals:
             totals[k] += c[k]

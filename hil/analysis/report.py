@@ -16,7 +16,7 @@ from hil.analysis.sensitivity import sensitivity_figures, sensitivity_fit
 from hil.analysis.servo import servo_figures
 from hil.analysis.timing import cycle_time_check, timing_figures
 from hil.analysis.view import LogView
-from hil.logfile import RUN_JSON_KEYS, Log, load
+from hil.logfile import RUN_JSON_KEYS, SIM_BUS, Log, load
 from hil.logfile.model import channels_text
 
 
@@ -31,6 +31,8 @@ def report(log: Log) -> dict:
     per_msg, totals = integrity(view)
     ct_total = cycle_time_check(view, per_msg)
     buses = bus_load(view, warnings)
+    channels = dict(buses)  # with the sim channel, for the frame counts
+    sim = buses.pop(SIM_BUS, None)  # no real bus: no load, no RTA, not under `buses`
     add_rta(view, buses)  # buses.<bus>.rta: worst-case response times (Davis et al. 2007)
     timing = timing_figures(view)
     deviation = deviation_figures(view, warnings)
@@ -43,10 +45,10 @@ def report(log: Log) -> dict:
         "run": {k: (_json_or_text(v) if k in RUN_JSON_KEYS else v) for k, v in log.meta.items()},
         "buses": buses,
         "timing": {**timing, "cycle_time_violations": ct_total},
-        "frames": {**totals, "malformed": sum(sum(b["malformed"].values()) for b in buses.values()),
-                   "unknown_id": sum(b["unknown_id_frames"] for b in buses.values()),
-                   "kernel_dropped": sum(b["kernel_dropped"] for b in buses.values()),
-                   "unrecorded_at_stop": sum(b["unrecorded_at_stop"] for b in buses.values()),
+        "frames": {**totals, "malformed": sum(sum(b["malformed"].values()) for b in channels.values()),
+                   "unknown_id": sum(b["unknown_id_frames"] for b in channels.values()),
+                   "kernel_dropped": sum(b["kernel_dropped"] for b in channels.values()),
+                   "unrecorded_at_stop": sum(b["unrecorded_at_stop"] for b in channels.values()),
                    "per_message": per_msg},
         "deviation": deviation,
         "dob": dob,
@@ -54,6 +56,10 @@ def report(log: Log) -> dict:
         "events": [{k: v for k, v in e.items() if k != "t"} for e in log.events],
         "warnings": warnings,
     }
+    if sim is not None:  # the emulator's sim-only frames, on a channel no real bus carries
+        out["sim"] = {k: sim[k] for k in ("frames", "malformed", "unknown_id_frames", "kernel_dropped",
+                                          "unrecorded_at_stop")} | {
+            "messages": {name: {"frames": m["frames"]} for name, m in sim["messages"].items()}}
     sens = sensitivity_figures(view)
     if sens is not None:  # a run with sine or multisine excitation
         out["sensitivity"] = sens

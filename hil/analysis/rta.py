@@ -341,16 +341,16 @@ def _largest_frame(db, bitrate: int, data_bitrate: int | None) -> Fraction:
 def bench_frame_sets(dbs: dict, rates: dict[str, tuple[int, int | None]], *, period_s, heartbeat_period_s=0.01,
                      reference: str = "AccRef", joint_space: bool = True, task_path: bool = False,
                      n_joints: int | None = None) -> dict[str, BusSet]:
-    """Each bus's set (`dbs`: bus -> resolved cantools database; `rates`: bus -> (bitrate,
-    data_bitrate)). Every bus but the control bus is a drive bus; each gets `extra_blocking_s` =
-    its longest DBC frame: a CANSimple command or request may be on the wire at any time. The
-    control bus carries nothing else."""
+    """Each real bus's set (`dbs`: bus -> resolved cantools database; `rates`: bus -> (bitrate,
+    data_bitrate)). Every bus but the control buses (control, control<N>) is a drive bus; each
+    gets `extra_blocking_s` = its longest DBC frame: a CANSimple command or request may be on the
+    wire at any time. A control bus carries nothing else."""
     out = {}
     for bus, db in dbs.items():
         if db is None:
             continue
         br, dr = rates.get(bus, (1_000_000, None))
-        if bus == "control":
+        if bus.rstrip("0123456789") == "control":  # control, control<N>
             out[bus] = BusSet(control_frames(db, period_s, reference=reference, joint_space=joint_space,
                                              task_path=task_path, n_joints=n_joints), br, dr)
         else:
@@ -364,7 +364,7 @@ def frames_from_spec(spec) -> dict[str, BusSet]:
 
     cfg = spec.cfg
     rates = {name: (b.bitrate, b.data_bitrate) for name, b in spec.buses.items()}
-    return bench_frame_sets({bus: c.db for bus, c in spec.codecs.items()}, rates, period_s=cfg.period_s,
+    return bench_frame_sets({b: spec.codecs[b].db for b in [*spec.control_buses, *spec.drive_buses]}, rates, period_s=cfg.period_s,
                             heartbeat_period_s=cfg.emulator.heartbeat_period_s,
                             reference="TorqueRef" if cfg.control.law in TORQUE_LAWS else "AccRef",
                             joint_space=cfg.control.space == "joint",
@@ -382,7 +382,7 @@ def frames_from_view(view) -> dict[str, BusSet]:
     cfg = (yaml.safe_load(raw) or {}) if raw is not None else {}
     rates = {bus: (int(bc.get("bitrate") or 1_000_000), bc.get("data_bitrate")) for bus, bc in view.bus_cfg.items()}
     space = view.meta.get("control_space") or (cfg.get("control") or {}).get("space", "joint")
-    return bench_frame_sets(view.dbs, rates, period_s=view.period,
+    return bench_frame_sets({b: view.dbs[b] for b in [*view.control_buses, *view.drive_buses]}, rates, period_s=view.period,
                             heartbeat_period_s=float((cfg.get("emulator") or {}).get("heartbeat_period_s", 0.01)),
                             reference=view.reference, joint_space=space == "joint",
                             task_path=(cfg.get("trajectory") or {}).get("kind") == "task_path",
@@ -392,7 +392,8 @@ def frames_from_view(view) -> dict[str, BusSet]:
 # ---------------------------------------------------------------- the report
 def rta_json(r: BusRTA) -> dict:
     """`buses.<bus>.rta`: times in us (C, R, B) and ms (T, D), to the ns."""
-    return {"schedulable": r.schedulable, "schedulable_without_sim": r.schedulable_without_sim,
+    return {"schedulable": r.schedulable, "frames_late": sum(not f.ok for f in r.frames),
+            "schedulable_without_sim": r.schedulable_without_sim,
             "utilization": round(r.utilization, 4), "basis": BASIS,
             "frames": {f.name: {"id": id_text(f.id, f.extended), "C_us": round(float(f.C) * 1e6, 3),
                                 "T_ms": round(float(f.T) * 1e3, 6), "D_ms": round(float(f.D) * 1e3, 6),
@@ -429,13 +430,26 @@ def verdict_line(bus: str, rta: dict) -> str:
             + (f": {worst}" if worst else "") + sim)
 
 
-def plan_warnings(spec, sim: bool = True) -> list[str]:
-    """`hil up`'s word on the run's bus plan before it starts: one line a bus that the worst case
-    cannot carry (its `verdict_line`); without the emulator (`sim` False) its sim-only frames
-    are not sent, and are left out of the verdict."""
+def plan_summary(spec) -> str:
+    """`hil up`'s one line on the run's bus plan: each real bus's worst-case utilization and verdict."""
+    parts = []
+    for bus, frames in frames_from_spec(spec).items():
+        r = analyse_set(frames)
+        parts.append(f"{bus} {100 * r.utilization:.0f} % {'schedulable' if r.schedulable else 'NOT schedulable'}")
+    return "buses, worst case (RTA): " + ", ".join(parts)
+
+
+def plan_warnings(spec) -> list[str]:
+    """`hil up`'s word on the run's bus plan before it starts: one line a real bus that the worst
+    case cannot carry (its `verdict_line`). The sim channel is no real bus: not analysed."""
     out = []
     for bus, frames in frames_from_spec(spec).items():
         rta = rta_json(analyse_set(frames))
-        if not rta["schedulable" if sim else "schedulable_without_sim"]:
+        if not rta["schedulable"]:
             out.append(verdict_line(bus, rta) + f" (hil inspect: buses.{bus}.rta)")
     return out
+
+
+REMEDIES = ("split the plan: drives onto another drive bus (joints[].drive_bus, buses.drive<N>), servos onto "
+            "another control bus (joints[].control_bus, buses.control<N>); or raise the bus's bitrate or "
+            "data_bitrate, or period_s")

@@ -45,7 +45,7 @@ def _stats_ms(x_ns: np.ndarray, keys=("p50", "p99", "max")) -> dict[str, float]:
 
 
 def cycle_time_check(view, per_msg: dict[str, dict]) -> int:
-    """Cycle-time violations (the DBC's GenMsgCycleTime) of every message on both buses, over
+    """Cycle-time violations (the DBC's GenMsgCycleTime) of every message on every bus, over
     the run, added to `per_msg`; returns their total. In lockstep a control frame's cycle is its
     E2E counter's: the servos wait for AccRef(k) on sample k+1, so AccRef(k), MonitorJoint(k)
     and JointState(k) often arrive after sample k+1 (a third of the cycles in a fig15 run),
@@ -55,6 +55,7 @@ def cycle_time_check(view, per_msg: dict[str, dict]) -> int:
     mapped by the sample. A frame that fails its E2E CRC is not a reception here (a receiver
     discards it)."""
     clock, lockstep = view.clock, view.lockstep
+    controls = view.control_buses
     total = 0
     for bus, db in view.dbs.items():
         for m in db.messages:
@@ -67,14 +68,14 @@ def cycle_time_check(view, per_msg: dict[str, dict]) -> int:
             has_counter = any(sg.name == "Counter" for sg in m.signals)
             if lockstep and m.name == f"NodeStatus_{NODE_RECORDER}":
                 continue  # the recorder's heartbeat runs on the wall clock by design: no lockstep figure
-            if lockstep and bus == "control" and m.name.startswith("NodeStatus") and d is not None:
+            if lockstep and bus in controls and m.name.startswith("NodeStatus") and d is not None:
                 # a node's heartbeat every 10th of its own cycles: judged on the cycle it carries, not
                 # on where lockstep's order puts it among the samples
                 k = np.asarray(d[1]["Cycle"], np.int64)[clock.run_slice(d[0].t)]
-            elif lockstep and bus == "control" and has_counter and not m.name.startswith("NodeStatus"):
+            elif lockstep and bus in controls and has_counter and not m.name.startswith("NodeStatus"):
                 k = d[1].cycle if d is not None else np.array([], np.int64)
             v = cycle_time_violations(t, m.cycle_time, lockstep, clock.t_sample, view.period, k)
-            key = m.name if bus == "control" or m.name not in per_msg else f"{bus}_{m.name}"
+            key = m.name if bus in controls or m.name not in per_msg else f"{bus}_{m.name}"
             entry = per_msg.setdefault(key, {"frames": int(len(fr.t))})
             entry["cycle_time_ms"] = m.cycle_time
             entry["cycle_time_violations"] = v
@@ -151,7 +152,10 @@ def timing_figures(view) -> dict:
 def timing_basis(view) -> str:
     """What the times of this log measure: real time, a lockstep run's wall clock (as fast as
     the CPUs allowed: no real-time figure, no deadlines), or the in-process engine's virtual
-    time (a fixed hop a frame: nothing measured)."""
+    time (a fixed hop a frame: nothing measured), or its wire model (the realtime schedule in
+    virtual time, every frame's time on its bus at its bit rate, arbitrated)."""
+    if view.wire_model:
+        return "virtual-wire"
     if view.meta.get("engine") == "inproc":
         return "virtual"
     return "realtime" if view.realtime else "lockstep-wall-clock"

@@ -12,7 +12,8 @@ import numpy as np
 from hil.analysis.decode import Signals, decode_all, group_slot, slot_signals
 from hil.analysis.integrity import crc_ok
 from hil.analysis.pairing import CycleClock
-from hil.logfile import Frames, bus_dbc, log_buses, Log, data_id_of, is_lockstep, is_realtime, reference_message
+from hil.logfile.names import on_wire_model
+from hil.logfile import SIM_BUS, Frames, bus_dbc, log_buses, Log, data_id_of, is_lockstep, is_realtime, reference_message
 
 
 class LogView:
@@ -55,6 +56,11 @@ class LogView:
         return is_lockstep(self.log.meta)
 
     @property
+    def wire_model(self) -> bool:
+        """The frames were timed by the in-process engine's wire model (`on_wire_model`)."""
+        return on_wire_model(self.log.meta)
+
+    @property
     def reference(self) -> str:
         """AccRef or TorqueRef: what the controller sends each joint each cycle."""
         return reference_message(self.log.meta)
@@ -72,6 +78,13 @@ class LogView:
         return json.loads(self.log.meta.get("buses", "{}"))
 
     # frames
+    def where(self, bus: str, name: str) -> str:
+        """The bus that carries message `name` of `bus`: "control" names the control side, so on a
+        split plan it is the control bus whose DBC has the message (on one control bus, itself)."""
+        if bus != "control" or len(self.control_buses) < 2:
+            return bus
+        return next((b for b in self.control_buses if self.message(b, name) is not None), bus)
+
     def message(self, bus: str, name: str):
         db = self.dbs.get(bus)
         try:
@@ -88,7 +101,7 @@ class LogView:
         out = {}
         for bus, db in self.dbs.items():
             try:
-                out[bus] = (ControlCodec if bus == "control" else DriveCodec)(db)
+                out[bus] = (ControlCodec if bus in self.e2e_buses else DriveCodec)(db)
             except Exception:  # noqa: BLE001 - a DBC the codec cannot compile: frames taken as they are
                 pass
         return out
@@ -129,14 +142,15 @@ class LogView:
             out[bus] = {"malformed": mal, "unknown_id_frames": sum(unknown), "unknown_ids": len(unknown)}
         return out
 
-    def crc_mask(self, m) -> np.ndarray:
-        """Which frames of control message `m` pass their E2E CRC (all, for a message without one)."""
-        if m.frame_id not in self._good:
-            fr = self.frames("control", m.frame_id)
+    def crc_mask(self, m, bus: str = "control") -> np.ndarray:
+        """Which frames of message `m` of an E2E bus (control, sim) pass their CRC (all, for a
+        message without one)."""
+        if (bus, m.frame_id) not in self._good:
+            fr = self.frames(bus, m.frame_id)
             crc = next((s for s in m.signals if s.name == "CRC"), None)
-            self._good[m.frame_id] = (crc_ok(fr, m.frame_id, crc.start // 8, self.data_id) if crc is not None
-                                      else np.ones(len(fr.t), bool))
-        return self._good[m.frame_id]
+            self._good[bus, m.frame_id] = (crc_ok(fr, m.frame_id, crc.start // 8, self.data_id) if crc is not None
+                                           else np.ones(len(fr.t), bool))
+        return self._good[bus, m.frame_id]
 
     def decoded(self, bus: str, name: str) -> tuple[Frames, Signals] | None:
         """`name`'s frames and signals; frames that fail their E2E CRC are left out, so a corrupt
@@ -144,7 +158,7 @@ class LogView:
         signals are decoded when first read, so only those the figures use are held. In realtime
         logs the counters are unwrapped with the frame times (gaps beyond 8 bits)."""
         if (bus, name) not in self._cache:
-            self._cache[bus, name] = self._good_frames(bus, name)
+            self._cache[bus, name] = self._good_frames(self.where(bus, name), name)
         return self._cache[bus, name]
 
     def _good_frames(self, bus: str, name: str) -> tuple[Frames, Signals] | None:
@@ -152,8 +166,8 @@ class LogView:
         fr = self.frames(bus, m.frame_id) if m is not None else None
         if fr is None or not len(fr.t):
             return None
-        if bus == "control":
-            ok = self.crc_mask(m)
+        if bus in self.e2e_buses:
+            ok = self.crc_mask(m, bus)
             if not ok.all():
                 fr = Frames(fr.t[ok], fr.data[ok], fr.is_fd, fr.is_ext)
             if not len(fr.t):
@@ -162,8 +176,9 @@ class LogView:
 
     def grouped(self, base: str, j: int, first: str) -> tuple[Frames, Signals] | None:
         """Joint j's signals of a grouped frame, slot suffixes removed (see `group_slot`)."""
-        where = group_slot(self.dbs.get("control"), base, j, first)
-        d = self.decoded("control", where[0]) if where else None
+        bus = next((b for b in self.e2e_buses if f"{base}_G0" in {m.name for m in self.dbs[b].messages}), "control")
+        where = group_slot(self.dbs.get(bus), base, j, first)
+        d = self.decoded(bus, where[0]) if where else None
         return (d[0], slot_signals(d[1], where[1])) if d else None
 
     def sample_t(self) -> np.ndarray:
@@ -176,9 +191,20 @@ class LogView:
         return enc.t if enc is not None else np.array([], dtype=np.int64)
 
     @property
+    def control_buses(self) -> list[str]:
+        """The control buses whose DBC the log has: control, control1, ..."""
+        return [b for b in self.dbs if b.rstrip("0123456789") == "control"]
+
+    @property
+    def e2e_buses(self) -> list[str]:
+        """The buses of the bench's own E2E-protected frames (counter and CRC): the control buses
+        and the sim channel."""
+        return [*self.control_buses, *([SIM_BUS] if SIM_BUS in self.dbs else [])]
+
+    @property
     def drive_buses(self) -> list[str]:
-        """The drive buses whose DBC the log has: every bus but the control bus."""
-        return [b for b in self.dbs if b != "control"]
+        """The drive buses whose DBC the log has: every bus but the control buses and the sim channel."""
+        return [b for b in self.dbs if b not in self.e2e_buses]
 
     def drive_bus_of(self, node: int) -> str:
         """The drive bus axis `node` is on (whose DBC has its frames); "drive" if none has."""

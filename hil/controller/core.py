@@ -1,5 +1,6 @@
-"""The controller on the control bus, sans I/O: JointState of every joint in, AccRef per
-joint (TorqueRef under a torque law), the monitoring frame and its heartbeat out.
+"""The controller on the control buses, sans I/O: JointState of every joint in, AccRef per
+joint (TorqueRef under a torque law) on that joint's control bus, the monitoring frame (on
+`control`) and its heartbeat (on every control bus) out.
 
 - Until the first JointState arrives it heartbeats (NodeStatus) every 10 ms: the servos
   wait for that to bring their axes up.
@@ -43,7 +44,9 @@ class ControllerCore(Outbox):
         self.law = Controller(cfg, Kinematics(model, cfg.robot.tool_frame))  # offline IK happens here
         self.s = ControllerState()
         self.js_ids = {cc.message(f"JointState_J{j}").frame_id: j for j in range(self.n)}
-        self.subscriptions = {"control": list(self.js_ids)}
+        self.bus_of = [spec.control_bus(j) for j in range(self.n)]  # each joint's control bus
+        self.buses = spec.control_buses
+        self.subscriptions = {b: [i for i, j in self.js_ids.items() if self.bus_of[j] == b] for b in self.buses}
         self.lockstep = spec.lockstep
         self.T = cfg.period_s
         self.q = np.zeros(self.n)
@@ -69,8 +72,9 @@ class ControllerCore(Outbox):
 
     def _heartbeat(self, cycle: int) -> None:
         self.hb_counter += 1
-        self.emit("control", self.cc.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN,
-                                                 cycle, 0, self.stale, self.hb_counter))
+        for bus in self.buses:  # the servos on each wait for it
+            self.emit(bus, self.cc.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN,
+                                               cycle, 0, self.stale, self.hb_counter))
 
     def on_frame(self, bus: str, msg: can.Message) -> None:
         j = self.js_ids.get(msg.arbitration_id)
@@ -145,7 +149,7 @@ class ControllerCore(Outbox):
         ref, make = (out.acc_ref, cc.acc_ref) if out.tau_ref is None else (out.tau_ref, cc.torque_ref)
         for j in range(self.n):
             if self.counter[j] >= 0:
-                self.emit("control", make(j, float(ref[j]), self.counter[j]))
+                self.emit(self.bus_of[j], make(j, float(ref[j]), self.counter[j]))
         if out.q_cmd is not None:
             for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd):
                 self.emit("control", m)

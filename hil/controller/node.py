@@ -1,10 +1,10 @@
-"""The controller process: `ControllerCore` on the control bus. The runner owns the bus,
+"""The controller process: `ControllerCore` on the control buses. The runner owns the buses,
 the clock and the waiting; every decision is the core's."""
 
 from __future__ import annotations
 
 from hil.controller.core import ControllerCore
-from hil.runtime.lifecycle import Node, drain, is_fresh
+from hil.runtime.lifecycle import Node, drain_all, is_fresh, recv_any
 from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 
@@ -22,27 +22,28 @@ class ControllerNode(Node):
         self.core = ControllerCore(self.spec)
         self.plan = FaultPlan(self.spec, self.name)
         self.plan.gate_inbox(self.core, self.clock.now)
-        self.bus = self.spec.open("control", self.core.subscriptions["control"])
-        self._buses.append(self.bus)
-        self.send_now(self.core, {"control": self.bus}, self.plan)  # each AccRef out as it is made
+        self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
+        self._buses += list(self.bus.values())
+        self.send_now(self.core, self.bus, self.plan)  # each AccRef out as it is made
 
     def _poll(self) -> None:
         self.core.poll(self.clock.now())
-        self.flush(self.core, {"control": self.bus}, self.plan)
+        self.flush(self.core, self.bus, self.plan)
 
     def _recv(self, limit: float):
+        """(bus, frame) of the next JointState on any control bus, or None by the core's wakeup."""
         wake = self.core.next_wakeup()
         left = limit if wake is None else min(limit, max(0.0, wake - self.clock.now()))
-        return self.bus.recv(timeout=left)
+        return recv_any(self.bus, left)
 
     def activate(self) -> None:
         """Heartbeat until the first JointState arrives: the servos wait for it to enable."""
         core = self.core
         while not self.stop and not core.started:
             self._poll()
-            msg = self._recv(0.005)
-            if msg is not None:
-                core.on_frame("control", msg)
+            got = self._recv(0.005)
+            if got is not None:
+                core.on_frame(*got)
             self.status.beat(state="waiting", cycle=0)
 
     def run(self) -> None:
@@ -51,11 +52,11 @@ class ControllerNode(Node):
             self._poll()
             if core.done:
                 break
-            msg = self._recv(POLL_S)
-            if msg is not None:
-                core.on_frame("control", msg)
-                if not self.spec.lockstep and not is_fresh(msg, core.T):  # we are late: skip to the newest
-                    drain(self.bus, lambda m: core.on_frame("control", m))
+            got = self._recv(POLL_S)
+            if got is not None:
+                core.on_frame(*got)
+                if not self.spec.lockstep and not is_fresh(got[1], core.T):  # we are late: skip to the newest
+                    drain_all(self.bus, core.on_frame)
             if self.status.due():  # built only when due: after a cycle's last JointState, the step is next
                 self.status.beat(**core.status())
         self.status.beat(force=True, **core.status())

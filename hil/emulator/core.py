@@ -1,5 +1,5 @@
-"""The emulator on the buses, sans I/O: the plant and its ODrive axes on the drive bus,
-ground truth on the control bus (sim-only IDs). It owns the bench's cycle.
+"""The emulator on the buses, sans I/O: the plant and its ODrive axes on their drive buses,
+ground truth on the sim channel (dbc/sim.dbc). It owns the bench's cycle.
 
 - Bring-up: heartbeats every `emulator.heartbeat_period_s`, commands served, brakes on
   until every axis is in closed-loop torque control (with `free_run`, standing in for real
@@ -40,7 +40,7 @@ from hil.kinematics import load_model
 from hil.protocol.cansimple import command_of
 from hil.protocol.codec import CAN_CLASSIC_MAX, NODE_RECORDER
 from hil.runtime.outbox import Outbox
-from hil.runtime.spec import BenchSpec
+from hil.runtime.spec import SIM_BUS, BenchSpec
 
 FLOW_EVERY = 50  # lockstep: cycles between flow-control checkpoints
 START_S = 0.002  # realtime: from `start` to the first deadline
@@ -67,7 +67,7 @@ class EmulatorCore(Outbox):
             heartbeat_rate_ms=round(1e3 * cfg.emulator.heartbeat_period_s), encoder_rate_ms=round(1e3 * cfg.period_s)))
             for j, lim in zip(cfg.joints, self.plant.tau_lim_motor.tolist())]
         self.by_node = {a.node_id: a for a in self.axes}
-        self.bus_of = {j.node_id: j.bus for j in cfg.joints}  # each axis's drive bus
+        self.bus_of = {j.node_id: j.drive_bus for j in cfg.joints}  # each axis's drive bus
         self.rec_id = self.cc.message(f"NodeStatus_{NODE_RECORDER}").frame_id
         # its axes' commands, and RTR requests on the IDs of what it sends only when asked; the
         # IDs it streams (encoder estimates, heartbeats) only where a client may request them
@@ -208,11 +208,11 @@ class EmulatorCore(Outbox):
             return
         k, s, applied = self.truth
         self.truth = None
-        cc = self.cc
+        sc = self.spec.sim_codec
         c = k & 0xFF
-        for m in cc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot, TauDis=s.tau_dis):
-            self.emit("control", m)
-        self.emit("control", cc.encode("SimTick", {"Cycle": k, "Applied": applied}, c))
+        for m in sc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot, TauDis=s.tau_dis):
+            self.emit(SIM_BUS, m)
+        self.emit(SIM_BUS, sc.encode("SimTick", {"Cycle": k, "Applied": applied}, c))
 
     def torques_in(self) -> bool:
         return not self.pending

@@ -20,7 +20,7 @@ from hil.emulator.core import EmulatorCore
 from hil.runtime.lifecycle import Node, drain, drain_all, recv_any
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 from hil.runtime.faults import FaultPlan
-from hil.runtime.spec import BenchSpec
+from hil.runtime.spec import SIM_BUS, BenchSpec
 
 RECORDER_WINDOW = 400  # lockstep: cycles the emulator may run ahead of the recorder
 POLL_S = 0.05
@@ -44,8 +44,10 @@ class EmulatorNode(Node):
         self.plan = FaultPlan(self.spec, self.name)
         self.plan.gate_inbox(self.core, self.clock.now)
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
+        if SIM_BUS in self.spec.buses:  # its sim-only frames: sent, never received
+            self.bus[SIM_BUS] = self.spec.open_tx(SIM_BUS)
         self._buses += list(self.bus.values())
-        self.drives = {name: b for name, b in self.bus.items() if name != "control"}  # its axes' buses
+        self.drives = {name: b for name, b in self.bus.items() if name in self.spec.drive_buses}  # its axes' buses
         self.send_now(self.core, self.bus, self.plan)  # each axis's estimate out as it is made
 
     def _flush(self) -> None:

@@ -15,6 +15,7 @@ from hil.logfile.names import (
                                ROBOT_URDF,
                                RUN_JSON_KEYS,
                                RUN_METADATA,
+                               SIM_BUS,
                                STATS_METADATA,
                                bus_dbc,
                                data_id_of,
@@ -28,6 +29,6 @@ from hil.logfile.reader import check_file, frames_in_order, load
 
 __all__ = ["CONFIG_YAML", "CONTROL_DBC", "DATA_ID", "DRIVE_DBC", "EVENTS_TOPIC", "LOCKSTEP",
            "PACKED_BATCH", "PACKED_ENCODING", "PACKED_LAYOUT", "REALTIME", "ROBOT_URDF", "RUN_JSON_KEYS",
-           "RUN_METADATA", "STATS_METADATA", "DamagedChunk", "Frames", "Log", "PackedBatch", "bus_dbc", "check_file",
+           "RUN_METADATA", "SIM_BUS", "STATS_METADATA", "DamagedChunk", "Frames", "Log", "PackedBatch", "bus_dbc", "check_file",
            "data_id_of", "frames_from_packed", "frames_in_order", "is_lockstep", "is_realtime", "load", "log_buses",
            "reference_message"]

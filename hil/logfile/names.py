@@ -22,18 +22,20 @@ RUN_JSON_KEYS = ("versions", "buses", "limits", "joints", "cycles", "seed", "dob
 # attachments
 CONTROL_DBC = "control.dbc"
 DRIVE_DBC = "drive.dbc"
+SIM_BUS = "sim"  # the emulator's sim-only frames: a channel no real bus carries (no load, no RTA)
 CONFIG_YAML = "config.yaml"
 ROBOT_URDF = "robot.urdf"
 CLASSIC_BUSES = ("control", "drive")  # the buses of a log whose run metadata names none
 
 
 def bus_dbc(bus: str) -> str:
-    """The DBC attachment of a bus: control.dbc, drive.dbc, drive<N>.dbc."""
+    """The DBC attachment of a bus: control.dbc, drive.dbc, drive<N>.dbc, sim.dbc."""
     return f"{bus}.dbc"
 
 
 def log_buses(meta: Mapping[str, str]) -> list[str]:
-    """The buses of a run, in its order: the control bus, then each drive bus (hil.run `buses`)."""
+    """The buses of a run, in its order: the control bus, each drive bus, the sim channel (hil.run
+    `buses`; logs from before the sim channel carried the sim-only frames on the control bus)."""
     try:
         return list(json.loads(meta["buses"])) or list(CLASSIC_BUSES)
     except (KeyError, ValueError, TypeError):
@@ -77,6 +79,13 @@ def bus_of(topic: str) -> str:
 
 # run modes (hil.run `mode`): the one place that says what realtime and lockstep mean
 LOCKSTEP, REALTIME = "lockstep", "realtime"
+WIRE_MODEL = "wire_model"  # hil.run key, "true": an in-process run on the wire model (frames timed by their bus)
+
+
+def on_wire_model(meta: Mapping[str, str]) -> bool:
+    """The in-process engine's wire model timed the frames: the cores on their realtime schedule
+    in virtual time, each frame delivered at its end of frame on its bus."""
+    return meta.get(WIRE_MODEL) == "true"
 
 
 def is_realtime(meta: Mapping[str, str]) -> bool:

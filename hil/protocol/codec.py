@@ -25,7 +25,7 @@ import cantools
 import crcmod
 from cantools.database.can import Database, Message
 
-from dbc import CONTROL_DBC, DRIVE_DBC
+from dbc import CONTROL_DBC, DRIVE_DBC, SIM_DBC
 from hil.errors import CrcError, DecodeError, EncodeError, ParseError
 
 # Offsets of the resolved copies. Joint j's per-joint frames sit at template ID + j.
@@ -125,7 +125,7 @@ def _database(template: Database, messages: list[Message]) -> Database:
 
 def resolve_control_db(n_joints: int, template: Path = CONTROL_DBC) -> Database:
     if not 1 <= n_joints <= MAX_JOINTS:
-        raise ParseError(f"control bus supports 1..{MAX_JOINTS} joints, got {n_joints}")
+        raise ParseError(f"the bench supports 1..{MAX_JOINTS} joints, got {n_joints}")
     tdb = _load(template)
     msgs = []
     for m in tdb.messages:
@@ -142,6 +142,16 @@ def resolve_control_db(n_joints: int, template: Path = CONTROL_DBC) -> Database:
         else:
             msgs.append(copy.deepcopy(m))
     return _database(tdb, msgs)
+
+
+def subset_db(db: Database, keep) -> Database:
+    """The messages of a resolved database for which `keep(message)` holds (one bus's share)."""
+    return _database(db, [copy.deepcopy(m) for m in db.messages if keep(m)])
+
+
+def resolve_sim_db(n_joints: int) -> Database:
+    """The sim channel's DBC for `n_joints`: SimTruth groups, SimTick (resolved as the control DBC is)."""
+    return resolve_control_db(n_joints, SIM_DBC)
 
 
 def resolve_drive_db(node_ids: list[int], template: Path = DRIVE_DBC) -> Database:

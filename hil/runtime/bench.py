@@ -17,11 +17,12 @@ ENGINES = ("processes", "inproc")
 
 def plan(cfg: Config, *, engine: str = "processes", bus_specs: dict[str, str] | None = None,
          lockstep: bool = False, torque_enabled: bool = True, rt: bool = False, data_id: int | None = None,
-         emulator: bool = True) -> BenchSpec:
+         emulator: bool = True, force: bool = False, wire: bool = False) -> BenchSpec:
     """The run's spec, checked: the engine and its options, the robot against the config, and
     (processes engine) every bus opened once and claimed, so a bad choice is one error before
     anything starts. The in-process engine is lockstep by nature. A run gets a fresh random E2E
-    data ID unless one is given."""
+    data ID unless one is given. A plan whose worst-case bus timing (`hil.analysis.rta`) cannot
+    meet its deadlines is refused, naming the frames and the remedies, unless `force`."""
     from hil.kinematics import check_robot
     from hil.protocol.codec import new_data_id
 
@@ -29,12 +30,21 @@ def plan(cfg: Config, *, engine: str = "processes", bus_specs: dict[str, str] | 
         raise HilError(f"--engine {engine}: expected {' or '.join(ENGINES)}")
     if engine == "inproc" and (rt or not emulator):
         raise HilError("--engine inproc runs the emulator in lockstep: it takes neither --rt nor --no-emulator")
+    if wire and (engine != "inproc" or lockstep):
+        raise HilError("--wire runs the in-process engine on the realtime schedule in virtual time, each bus "
+                       "timing its frames: give it --engine inproc, without --lockstep")
     if engine == "inproc" and bus_specs:
         raise HilError("--engine inproc hands frames from core to core in memory, on no bus: it takes no --bus")
     check_robot(cfg)
-    spec = BenchSpec.build(cfg, bus_specs or {}, lockstep=lockstep or engine == "inproc",
-                           torque_enabled=torque_enabled, rt=rt,
+    spec = BenchSpec.build(cfg, bus_specs or {}, lockstep=(lockstep or engine == "inproc") and not wire,
+                           torque_enabled=torque_enabled, rt=rt, sim=emulator,
                            data_id=new_data_id() if data_id is None else data_id)
+    if not force:
+        from hil.analysis.rta import REMEDIES, plan_warnings
+
+        if late := plan_warnings(spec):
+            raise HilError(f"the bus plan cannot meet its deadlines: {'; '.join(late)}. Remedies: {REMEDIES}; "
+                           "--force runs it anyway")
     if engine == "processes":
         spec.probe(emulator=emulator)  # a bus in use is refused; real drives are expected to talk on theirs
     return spec
@@ -42,12 +52,13 @@ def plan(cfg: Config, *, engine: str = "processes", bus_specs: dict[str, str] | 
 
 def run_bench(spec: BenchSpec, path: Path, *, engine: str = "processes",
               on_status: Callable[[dict], None] | None = None, emulator: bool = True,
-              on_started: Callable[[str], None] | None = None) -> RunResult:
-    """Run the planned bench into the MCAP at `path` and say how it ended."""
+              on_started: Callable[[str], None] | None = None, wire: bool = False) -> RunResult:
+    """Run the planned bench into the MCAP at `path` and say how it ended (`wire`: the in-process
+    engine on its wire model, `hil.runtime.inproc`)."""
     if engine == "inproc":
         from hil.runtime.inproc import InprocEngine
 
-        return InprocEngine(spec, path, on_status).run()
+        return InprocEngine(spec, path, on_status, wire=wire).run()
     from hil.runtime.supervisor import Supervisor
 
     return Supervisor(spec, path, on_status, emulator=emulator, on_started=on_started).run()

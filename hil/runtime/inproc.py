@@ -1,5 +1,5 @@
 """`hil up --engine inproc`: every node core in one process, under one deterministic
-scheduler, on virtual time. Lockstep by nature.
+scheduler, on virtual time. Lockstep, or the realtime schedule on the wire model (below).
 
 The cores are the ones the processes engine runs (`hil.{servo,controller,emulator,recorder}
 .core`), frames go through the same DBC codecs, and the same MCAP writer records them, so
@@ -17,6 +17,16 @@ Virtual time: every delivered frame advances it by HOP_S, and the emulator's sam
 stamped no earlier than t_run + k T, so a log's times and periods read as a real run's;
 timers (heartbeats, bring-up) and timeouts run on the same clock, so a lost input becomes a
 timeout and a fault, never a hang.
+
+The wire model (`wire=True`, `hil up --engine inproc --wire`): the cores run their realtime
+logic (the spec is not lockstep: the emulator samples at t0 + k T and steps the plant at its
+cutoff with what came, the controller gathers for T/2, each servo acts on its freshest sample),
+on virtual time, deterministic. Each real bus is a `Wire` (`hil.runtime.wire`): a frame a core
+sends is queued on its bus at the virtual time the core acted, serialized at the bus's bit rate,
+arbitrated by ID, and delivered at its end of frame; the cores themselves take no time. So the
+log shows the latencies, stale inputs and deadline misses the wires alone would cause, and an
+overloaded plan misses where a real bus would. The sim channel is no real bus: its frames are
+delivered at once.
 """
 
 from __future__ import annotations
@@ -30,12 +40,13 @@ from typing import Callable
 from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
 from hil.errors import HilError, NodeFault
-from hil.logfile.names import LOCKSTEP
+from hil.logfile.names import LOCKSTEP, REALTIME, WIRE_MODEL
 from hil.recorder.forked import ForkedRecorder
 from hil.runtime.faults import FaultPlan, stopping_nodes
-from hil.runtime.spec import BenchSpec
+from hil.runtime.spec import SIM_BUS, BenchSpec
 from hil.runtime.stops import StopCategory
 from hil.runtime.supervisor import RunResult
+from hil.runtime.wire import WireSet
 from hil.servo.core import ServoCore
 
 HOP_S = 1e-6  # virtual time a delivered frame takes
@@ -44,9 +55,10 @@ DELIVER_BATCH = 4096  # frames delivered between two looks at the status clock (
 
 
 class InprocEngine:
-    def __init__(self, spec: BenchSpec, path: Path, on_status: Callable[[dict], None] | None = None):
-        if not spec.lockstep:
-            raise HilError("--engine inproc runs lockstep only (one deterministic scheduler); add --lockstep")
+    def __init__(self, spec: BenchSpec, path: Path, on_status: Callable[[dict], None] | None = None,
+                 wire: bool = False):
+        if not spec.lockstep and not wire:
+            raise HilError("--engine inproc runs lockstep, or the realtime schedule on its wire model (--wire)")
         self.spec, self.path = spec, path
         self.on_status = on_status or (lambda _s: None)
         buses = {n: dataclasses.replace(rb, backend="inproc", channel="memory", port=0, notice="")
@@ -72,6 +84,8 @@ class InprocEngine:
         self.t_run: float | None = None
         self.t_loop = self.loop_s = 0.0  # wall clock of the cycles (first sample to last)
         self.recorder: ForkedRecorder | None = None
+        self.wires = WireSet.of({b: (rb.bitrate, rb.data_bitrate) for b, rb in spec.buses.items()
+                                 if b != SIM_BUS}) if wire else None
 
     # --------------------------------------------------------------- plumbing
     def _event(self, node: str, name: str, fields: dict) -> None:
@@ -85,7 +99,13 @@ class InprocEngine:
         plan = self.plans[core.name]
         if plan.active:
             out = plan.outgoing(out, core.k, self.now)
-        if out:
+        if out and self.wires is not None:  # onto the wires, at the time it acted
+            for bus, msg in out:
+                if bus in self.wires:
+                    self.wires.queue(self.now, bus, msg)
+                else:
+                    self.queue.append((bus, msg))
+        elif out:
             self.queue.extend(out)
         if core.events or plan.events:
             for events in (core.events, plan.events):
@@ -103,18 +123,21 @@ class InprocEngine:
         loop has its status to give); without `poll` (at a stop) every one, the cores taking
         the frames in but acting on nothing more, so the queue drains."""
         queue, routes, record, collect = self.queue, self.routes, self.recorder.record, self._collect
-        emu, T, wall0 = self.emulator, self.spec.cfg.period_s, self.wall0
+        emu, T, wall0, lockstep = self.emulator, self.spec.cfg.period_s, self.wall0, self.spec.lockstep
         now = self.now
         left = DELIVER_BATCH if poll else -1
+        hop = HOP_S if self.wires is None else 0.0  # on the wire model, the wires take the time
         while queue and left:
             left -= 1
             bus, msg = queue.popleft()
-            now += HOP_S
-            if self.t_run is not None:
+            now += hop
+            if self.t_run is not None and hop:
                 now = max(now, self.t_run + emu.k * T)
             self.now = now
             msg.timestamp = wall0 + now
             record(bus, msg)
+            if not lockstep:  # realtime cores judge arrival times on their own clock: the virtual one
+                msg.timestamp = now
             for core in routes.get((bus, msg.arbitration_id), ()):
                 core.on_frame(bus, msg)
                 if poll:
@@ -122,10 +145,28 @@ class InprocEngine:
                 collect(core)
             if self.t_run is None and emu.running:
                 self.t_run, self.t_loop = now, time.perf_counter()
+                if not lockstep:
+                    emu.start(now)  # the cycles' schedule, as the realtime emulator node starts it
+
+    def _wire_step(self, poll: bool = True) -> bool:
+        """The wires' next end of frame: virtual time goes to it, and the frames ending then go
+        through the same delivery as the rest (`_deliver`). False when nothing is on a wire."""
+        t = self.wires.next_delivery()
+        if t is None:
+            return False
+        self.now = max(self.now, float(t))
+        self.queue.extend((bus, msg) for _end, bus, msg in self.wires.deliver(t))
+        self._deliver(poll)
+        return True
 
     def _timers(self) -> None:
-        """Nothing queued: advance virtual time to the next timer and run the cores due."""
+        """Nothing queued: advance virtual time to the next end of frame on a wire or the next
+        timer, whichever comes first, and deliver it or run the cores due."""
         wakes = [(w, c) for c in self.cores if (w := c.next_wakeup()) is not None]
+        if self.wires is not None and (t := self.wires.next_delivery()) is not None and \
+                (not wakes or t <= min(w for w, _ in wakes)):
+            self._wire_step()
+            return
         if not wakes:
             raise HilError("in-process engine: no frame queued and no timer set (a deadlock)")
         self.now = max(self.now, min(w for w, _ in wakes))
@@ -141,10 +182,12 @@ class InprocEngine:
         n = self.spec.cfg.cycles
         t_start = time.monotonic()
         self.wall0 = time.time()
-        self.recorder = ForkedRecorder(self.spec, self.path, {"engine": "inproc"})
+        self.recorder = ForkedRecorder(self.spec, self.path, {"engine": "inproc", **(
+            {WIRE_MODEL: "true"} if self.wires is not None else {})})
         ok, reason, fault_node = False, "", None
         try:
-            self._event("supervisor", "bench_started", {"mode": LOCKSTEP, "engine": "inproc", "cycles": n})
+            self._event("supervisor", "bench_started", {"mode": LOCKSTEP if self.spec.lockstep else REALTIME,
+                                                         "engine": "inproc", "cycles": n})
             for core in self.cores:
                 self._poll(core)
             t_status = time.monotonic()
@@ -179,6 +222,12 @@ class InprocEngine:
         return RunResult(self.path, ok, reason, done, n, time.monotonic() - t_start, self.events, stats,
                          expected_stop=fault_node in stopping_nodes(self.spec.cfg, True))
 
+    def _drain(self) -> None:
+        """At a stop: every frame still queued, and still on a wire, delivered."""
+        self._deliver(poll=False)
+        while self.wires is not None and self._wire_step(poll=False):
+            pass
+
     def _stop(self) -> None:
         """Reverse start order, as the processes engine: every servo's axis torque-free and
         IDLE, delivered to the drives; then the recorder finalizes the file."""
@@ -186,9 +235,9 @@ class InprocEngine:
             for s in reversed(self.servos):
                 s.shutdown()
                 self._collect(s)
-            self._deliver(poll=False)
+            self._drain()
             self.emulator.stop()  # the drives act on the commands now (lockstep latches some)
             self._collect(self.emulator)
-            self._deliver(poll=False)
+            self._drain()
         finally:
             self.recorder.finalize()

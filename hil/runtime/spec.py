@@ -12,6 +12,9 @@ from hil.transport import bus as busmod
 from hil.protocol import codec
 from hil.config import Config
 from hil.errors import BusError
+from hil.logfile.names import SIM_BUS
+
+SEND_ONLY_ID = 0x7FF  # the filter of a send-only handle: an ID no bench node sends
 
 
 @dataclass
@@ -22,28 +25,61 @@ class BenchSpec:
     torque_enabled: bool = True
     rt: bool = False
     data_id: int | None = None  # the run's E2E data ID (`hil up` picks one); None: the pre-data-ID CRC
+    sim: bool = True  # the emulator runs: its sim channel is a bus of the run
 
     @classmethod
     def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> "BenchSpec":
         specs = dict(bus_specs or {})
         every = specs.pop("*", None)
-        if unknown := [n for n in specs if n not in cfg.buses.all()]:
-            raise BusError(f"--bus {unknown[0]}=...: this config's buses are {', '.join(cfg.buses.all())}")
-        buses = {name: busmod.resolve(name, b, specs.get(name, every)) for name, b in cfg.buses.all().items()}
+        plan = [*cfg.bus_plan(), *([SIM_BUS] if kw.get("sim", True) else [])]
+        if unknown := [n for n in specs if n not in plan]:
+            raise BusError(f"--bus {unknown[0]}=...: this run's buses are {', '.join(plan)}")
+        named = {n: cfg.buses.all()[n] for n in plan}
+        # a bare --bus SPEC sets every bus; one that names an interface (pcan:PCAN_USBBUS1) only
+        # the real ones: the sim channel stays where its config puts it unless named
+        sim_spec = every if every is not None and ":" not in every else None
+        buses = {name: busmod.resolve(name, b, specs.get(name, every if name != SIM_BUS else sim_spec))
+                 for name, b in named.items()}
         return cls(cfg, buses, **kw)
 
     @property
     def drive_buses(self) -> list[str]:
-        """The drive buses, in the config's order."""
-        return self.cfg.buses.drives()
+        """The run's drive buses, in the config's order."""
+        return [b for b in self.buses if b in self.cfg.buses.drives()]
+
+    @property
+    def control_buses(self) -> list[str]:
+        """The run's control buses: `control`, then any further one a servo is on."""
+        return [b for b in self.buses if b in self.cfg.buses.controls()]
 
     def drive_bus(self, joint: int) -> str:
         """The drive bus joint `joint`'s drive is on."""
-        return self.cfg.joints[joint].bus
+        return self.cfg.joints[joint].drive_bus
+
+    def control_bus(self, joint: int) -> str:
+        """The control bus joint `joint`'s servo is on."""
+        return self.cfg.joints[joint].control_bus
 
     def drive_db(self, bus: str):
         """The drive DBC of one drive bus: the CANSimple frames of the axes on it."""
-        return codec.resolve_drive_db([j.node_id for j in self.cfg.joints if j.bus == bus])
+        return codec.resolve_drive_db([j.node_id for j in self.cfg.joints if j.drive_bus == bus])
+
+    def control_db(self, bus: str):
+        """The control DBC of one control bus: the frames of the servos on it and the controller's
+        heartbeat; on `control` also the monitoring frames and the emulator's and recorder's
+        heartbeats. With one control bus, the whole resolved control DBC."""
+        if len(self.control_buses) == 1:
+            return self.control.db
+        on = [j for j, jc in enumerate(self.cfg.joints) if jc.control_bus == bus]
+        nodes = {codec.NODE_CONTROLLER, *(codec.servo_node(j) for j in on),
+                 *((codec.NODE_EMULATOR, codec.NODE_RECORDER) if bus == "control" else ())}
+
+        def here(m) -> bool:
+            base, index = codec.ControlCodec._split(m)
+            if base in codec.PER_JOINT:
+                return index in on
+            return index in nodes if base == "NodeStatus" else bus == "control"
+        return codec.subset_db(self.control.db, here)
 
     @property
     def dob(self) -> bool:
@@ -55,13 +91,21 @@ class BenchSpec:
         return codec.ControlCodec(codec.resolve_control_db(self.cfg.n_joints), self.data_id)
 
     @cached_property
+    def sim_codec(self) -> codec.ControlCodec:
+        """The sim channel's: SimTruth, SimTick (E2E-protected as the control frames are)."""
+        return codec.ControlCodec(codec.resolve_sim_db(self.cfg.n_joints), self.data_id)
+
+    @cached_property
     def drive(self) -> codec.DriveCodec:
         return codec.DriveCodec(codec.resolve_drive_db([j.node_id for j in self.cfg.joints]))
 
     @cached_property
     def codecs(self) -> dict:
         """Each bus's codec, by bus: the control codec, and on each drive bus one of its axes."""
-        return {"control": self.control, **{b: codec.DriveCodec(self.drive_db(b)) for b in self.drive_buses}}
+        return {**{b: self.control if len(self.control_buses) == 1 else codec.ControlCodec(self.control_db(b), self.data_id)
+                   for b in self.control_buses},
+                **{b: codec.DriveCodec(self.drive_db(b)) for b in self.drive_buses},
+                **({SIM_BUS: self.sim_codec} if SIM_BUS in self.buses else {})}
 
     def probe(self, emulator: bool = True) -> None:
         """Open and close every bus once (creating vcanN where needed), so a bus that cannot
@@ -69,11 +113,10 @@ class BenchSpec:
         for this process (`busmod.claim`: a second `hil up` on the same bus is refused), and must
         be quiet for `busmod.LISTEN_S` (a frame there is someone else's). Without our emulator
         (`emulator=False`) the drives are expected to talk: the drive bus is not listened to, and
-        on the control bus what an emulator sends (its NodeStatus, sim-only frames) is allowed."""
+        on the control bus what an emulator sends (its NodeStatus) is allowed. The sim channel is
+        a bus of the run only with our emulator."""
         listen = list(self.buses) if emulator else ["control"]
-        allow = {} if emulator else {"control": {
-            m.frame_id for m in self.control.db.messages
-            if "emulator" in m.senders or m.name == f"NodeStatus_{codec.NODE_EMULATOR}"}}
+        allow = {} if emulator else {"control": {self.control.message(f"NodeStatus_{codec.NODE_EMULATOR}").frame_id}}
         errors, opened = [], {}
         for name, rb in self.buses.items():  # claimed in one fixed order: of two benches, one wins
             try:
@@ -97,6 +140,10 @@ class BenchSpec:
                 b.shutdown()
         if errors:
             raise BusError("; ".join(errors))
+
+    def open_tx(self, name: str) -> can.BusABC:
+        """A send-only handle: its filter passes one ID (SEND_ONLY_ID) that no bench node sends."""
+        return self.open(name, [SEND_ONLY_ID], rcvbuf=1 << 16)
 
     def open(self, name: str, ids: list[int] | None = None, rcvbuf: int = busmod.RCVBUF) -> can.BusABC:
         """Open one bus, with exact-ID receive filters when `ids` is given."""

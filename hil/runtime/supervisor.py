@@ -30,7 +30,6 @@ from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
-SEND_ONLY_ID = 0x7FF  # the supervisor's drive socket only sends: its filter passes an ID no drive sends
 RECORDER_GRACE_S = 5.0  # the recorder drains (at most 3.2 s) and finalizes; never cut that short
 
 
@@ -211,7 +210,7 @@ class Supervisor:
             joint = self.spec.cfg.joints[p.joint]
             node = joint.node_id
             try:
-                self.drive_tx[joint.bus].send(self.estop_frames[node])
+                self.drive_tx[joint.drive_bus].send(self.estop_frames[node])
                 estop = node
             except Exception:  # noqa: BLE001 - the stop goes on whatever the bus does
                 pass
@@ -267,8 +266,8 @@ class Supervisor:
     def wait_for_drives(self) -> None:
         """--no-emulator: every configured drive must heartbeat on its drive bus in time."""
         dc, joints = self.spec.drive, self.spec.cfg.joints
-        want = {(j.bus, dc.message(f"Axis{j.node_id}_Heartbeat").frame_id): j.node_id for j in joints}
-        buses = {b: self.spec.open(b, [i for (on, i) in want if on == b]) for b in dict.fromkeys(j.bus for j in joints)}
+        want = {(j.drive_bus, dc.message(f"Axis{j.node_id}_Heartbeat").frame_id): j.node_id for j in joints}
+        buses = {b: self.spec.open(b, [i for (on, i) in want if on == b]) for b in dict.fromkeys(j.drive_bus for j in joints)}
         seen: set[int] = set()
         deadline = time.monotonic() + self.spec.cfg.runtime.drive_timeout_s
         try:
@@ -306,7 +305,7 @@ class Supervisor:
         try:
             # sends only (Estop to a dead servo's axis), so its receive queue stays small; the
             # frames are built now, so that a fault costs a send and no DBC resolution
-            self.drive_tx = {b: self.spec.open(b, [SEND_ONLY_ID], rcvbuf=1 << 16) for b in self.spec.drive_buses}
+            self.drive_tx = {b: self.spec.open_tx(b) for b in self.spec.drive_buses}
             self.estop_frames = {j.node_id: self.spec.drive.estop(j.node_id) for j in cfg.joints}
             order = [("recorder", "recorder", None)]
             if self.emulator:

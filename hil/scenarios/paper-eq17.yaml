@@ -15,7 +15,7 @@ control: {space: joint}
 joints:
   - {name: base_yaw, node_id: 0, J_n: 1.317, tau_max: 60.0, plant: {kt_ratio: 0.95, viscous: 2.0, coulomb: 3.0}}
   - {name: shoulder, node_id: 1, J_n: 1.199, tau_max: 80.0, plant: {kt_ratio: 1.05, ripple: 0.02}}
-  - {name: elbow, node_id: 2, J_n: 0.600, tau_max: 40.0, plant: {kt_ratio: 0.97}}
+  - {name: elbow, node_id: 2, drive_bus: drive1, J_n: 0.600, tau_max: 40.0, plant: {kt_ratio: 0.97}}  # two drives a bus
 trajectory:
   kind: joint_ptp
   points:

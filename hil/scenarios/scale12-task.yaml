@@ -18,30 +18,40 @@ control: {space: task}
 # (model = pin.buildModelFromUrdf(str(config.urdf_path(cfg)))), rounded to 3 digits. The
 # torso is fixed, so each arm's block is arm6's at the same joint angles.
 joints:
-  - {name: left_base, node_id: 0, gear_ratio: 101, J_n: 1.546, K_tn: 13.0, tau_max: 150.0,
+  - {name: left_base, node_id: 0, drive_bus: drive, control_bus: control, gear_ratio: 101, J_n: 1.546, K_tn: 13.0, tau_max: 150.0,
      plant: {rotor_inertia: 4.0e-5, kt_ratio: 0.96, viscous: 2.5, coulomb: 4.0}}
-  - {name: left_shoulder, node_id: 1, gear_ratio: 160, J_n: 3.195, K_tn: 16.0, tau_max: 150.0,
+  - {name: left_shoulder, node_id: 1, drive_bus: drive, control_bus: control, gear_ratio: 160, J_n: 3.195, K_tn: 16.0, tau_max: 150.0,
      plant: {rotor_inertia: 4.0e-5, kt_ratio: 1.05, viscous: 3.0, coulomb: 5.0, ripple: 0.02}}
-  - {name: left_elbow, node_id: 2, gear_ratio: 121, J_n: 1.152, K_tn: 12.0, tau_max: 150.0,
+  - {name: left_elbow, node_id: 2, drive_bus: drive1, control_bus: control1, gear_ratio: 121, J_n: 1.152, K_tn: 12.0, tau_max: 150.0,
      plant: {rotor_inertia: 3.0e-5, kt_ratio: 0.97, viscous: 2.0, coulomb: 3.5}}
-  - {name: left_wrist1, node_id: 3, gear_ratio: 101, J_n: 0.121, K_tn: 3.0, tau_max: 28.0,
+  - {name: left_wrist1, node_id: 3, drive_bus: drive1, control_bus: control1, gear_ratio: 101, J_n: 0.121, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 1.03, viscous: 0.4, coulomb: 0.8}}
-  - {name: left_wrist2, node_id: 4, gear_ratio: 101, J_n: 0.106, K_tn: 3.0, tau_max: 28.0,
+  - {name: left_wrist2, node_id: 4, drive_bus: drive2, control_bus: control1, gear_ratio: 101, J_n: 0.106, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 0.96, viscous: 0.4, coulomb: 0.8, ripple: 0.02}}
-  - {name: left_wrist3, node_id: 5, gear_ratio: 101, J_n: 0.102, K_tn: 3.0, tau_max: 28.0,
+  - {name: left_wrist3, node_id: 5, drive_bus: drive2, control_bus: control1, gear_ratio: 101, J_n: 0.102, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 1.02, viscous: 0.3, coulomb: 0.6}}
-  - {name: right_base, node_id: 6, gear_ratio: 101, J_n: 1.546, K_tn: 13.0, tau_max: 150.0,
+  - {name: right_base, node_id: 6, drive_bus: drive3, control_bus: control1, gear_ratio: 101, J_n: 1.546, K_tn: 13.0, tau_max: 150.0,
      plant: {rotor_inertia: 4.0e-5, kt_ratio: 1.04, viscous: 2.5, coulomb: 4.0}}
-  - {name: right_shoulder, node_id: 7, gear_ratio: 160, J_n: 3.195, K_tn: 16.0, tau_max: 150.0,
+  - {name: right_shoulder, node_id: 7, drive_bus: drive3, control_bus: control2, gear_ratio: 160, J_n: 3.195, K_tn: 16.0, tau_max: 150.0,
      plant: {rotor_inertia: 4.0e-5, kt_ratio: 0.95, viscous: 3.0, coulomb: 5.0, ripple: 0.02}}
-  - {name: right_elbow, node_id: 8, gear_ratio: 121, J_n: 1.152, K_tn: 12.0, tau_max: 150.0,
+  - {name: right_elbow, node_id: 8, drive_bus: drive4, control_bus: control2, gear_ratio: 121, J_n: 1.152, K_tn: 12.0, tau_max: 150.0,
      plant: {rotor_inertia: 3.0e-5, kt_ratio: 1.03, viscous: 2.0, coulomb: 3.5}}
-  - {name: right_wrist1, node_id: 9, gear_ratio: 101, J_n: 0.121, K_tn: 3.0, tau_max: 28.0,
+  - {name: right_wrist1, node_id: 9, drive_bus: drive4, control_bus: control2, gear_ratio: 101, J_n: 0.121, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 0.97, viscous: 0.4, coulomb: 0.8}}
-  - {name: right_wrist2, node_id: 10, gear_ratio: 101, J_n: 0.106, K_tn: 3.0, tau_max: 28.0,
+  - {name: right_wrist2, node_id: 10, drive_bus: drive5, control_bus: control2, gear_ratio: 101, J_n: 0.106, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 1.04, viscous: 0.4, coulomb: 0.8, ripple: 0.02}}
-  - {name: right_wrist3, node_id: 11, gear_ratio: 101, J_n: 0.102, K_tn: 3.0, tau_max: 28.0,
+  - {name: right_wrist3, node_id: 11, drive_bus: drive5, control_bus: control2, gear_ratio: 101, J_n: 0.102, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 0.98, viscous: 0.3, coulomb: 0.6}}
+# Bus plan: two drives a 1 Mbit/s classic bus (drive .. drive5: 57 % worst case each); the
+# control side on three FD buses: control (two servos and the monitoring frames, which cost as
+# much as three more), control1 and control2 (five servos each); see README.
+buses:
+  drive2: {channel: vcan3, udp_port: 43123}
+  drive3: {channel: vcan4, udp_port: 43124}
+  drive4: {channel: vcan5, udp_port: 43125}
+  drive5: {channel: vcan6, udp_port: 43126}
+  control1: {channel: vcan10, udp_port: 43130, data_bitrate: 5000000}
+  control2: {channel: vcan11, udp_port: 43131, data_bitrate: 5000000}
 trajectory:
   kind: task_path
   # left: base, shoulder, elbow, wrist1, wrist2, wrist3; then right (rad)

@@ -18,18 +18,23 @@ control: {space: joint}
 # (model = pin.buildModelFromUrdf(str(config.urdf_path(cfg)))), rounded to 3 digits. The
 # configuration dependence, the payload and the rest are the DOB's to remove.
 joints:
-  - {name: base, node_id: 0, gear_ratio: 101, J_n: 0.955, K_tn: 13.0, tau_max: 150.0,
+  - {name: base, node_id: 0, drive_bus: drive, control_bus: control, gear_ratio: 101, J_n: 0.955, K_tn: 13.0, tau_max: 150.0,
      plant: {rotor_inertia: 4.0e-5, kt_ratio: 0.96, viscous: 2.5, coulomb: 4.0}}
-  - {name: shoulder, node_id: 1, gear_ratio: 160, J_n: 2.727, K_tn: 16.0, tau_max: 150.0,
+  - {name: shoulder, node_id: 1, drive_bus: drive, control_bus: control, gear_ratio: 160, J_n: 2.727, K_tn: 16.0, tau_max: 150.0,
      plant: {rotor_inertia: 4.0e-5, kt_ratio: 1.05, viscous: 3.0, coulomb: 5.0, ripple: 0.02}}
-  - {name: elbow, node_id: 2, gear_ratio: 121, J_n: 1.149, K_tn: 12.0, tau_max: 150.0,
+  - {name: elbow, node_id: 2, drive_bus: drive1, control_bus: control, gear_ratio: 121, J_n: 1.149, K_tn: 12.0, tau_max: 150.0,
      plant: {rotor_inertia: 3.0e-5, kt_ratio: 0.97, viscous: 2.0, coulomb: 3.5}}
-  - {name: wrist1, node_id: 3, gear_ratio: 101, J_n: 0.121, K_tn: 3.0, tau_max: 28.0,
+  - {name: wrist1, node_id: 3, drive_bus: drive1, control_bus: control1, gear_ratio: 101, J_n: 0.121, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 1.03, viscous: 0.4, coulomb: 0.8}}
-  - {name: wrist2, node_id: 4, gear_ratio: 101, J_n: 0.106, K_tn: 3.0, tau_max: 28.0,
+  - {name: wrist2, node_id: 4, drive_bus: drive2, control_bus: control1, gear_ratio: 101, J_n: 0.106, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 0.96, viscous: 0.4, coulomb: 0.8, ripple: 0.02}}
-  - {name: wrist3, node_id: 5, gear_ratio: 101, J_n: 0.102, K_tn: 3.0, tau_max: 28.0,
+  - {name: wrist3, node_id: 5, drive_bus: drive2, control_bus: control1, gear_ratio: 101, J_n: 0.102, K_tn: 3.0, tau_max: 28.0,
      plant: {rotor_inertia: 1.0e-5, kt_ratio: 1.02, viscous: 0.3, coulomb: 0.6}}
+# Bus plan: two drives a 1 Mbit/s classic bus (drive, drive1, drive2: 57 % worst case each),
+# three servos a control bus (control with the monitoring frames, control1); see README.
+buses:
+  drive2: {channel: vcan3, udp_port: 43123}
+  control1: {channel: vcan10, udp_port: 43130, data_bitrate: 5000000}
 trajectory:
   kind: joint_ptp
   points:

@@ -77,8 +77,8 @@ class ServoCore(Outbox):
         self.id_ref = cc.message(f"{self.ref_message}_J{joint}").frame_id
         self.id_ctl = cc.message(f"NodeStatus_{NODE_CONTROLLER}").frame_id
         # what the kernel (or the in-process engine) delivers to this node
-        self.drive_bus = spec.drive_bus(joint)  # the drive bus its axis is on
-        self.subscriptions = {self.drive_bus: [self.id_hb, self.id_enc], "control": [self.id_ref, self.id_ctl]}
+        self.drive_bus, self.control_bus = spec.drive_bus(joint), spec.control_bus(joint)  # its buses
+        self.subscriptions = {self.drive_bus: [self.id_hb, self.id_enc], self.control_bus: [self.id_ref, self.id_ctl]}
         self.lockstep = spec.lockstep
         self.n = spec.cfg.cycles
         self.bringup_timeout = sc.bringup_timeout_s
@@ -163,11 +163,11 @@ class ServoCore(Outbox):
 
     def awaiting(self) -> str | None:
         """The bus whose next frame the core needs before it can step: its drive bus (the next
-        encoder sample), "control" (lockstep: the reference of k-1, until it is lost), or None."""
+        encoder sample), its control bus (lockstep: the reference of k-1, until it is lost), or None."""
         if not self.enc:
             return self.drive_bus
         if self.lockstep and self.k > 0 and not self.ref_in() and self.stop_at is None:
-            return "control"
+            return self.control_bus
         return None
 
     # ------------------------------------------------------------------ decisions
@@ -240,7 +240,7 @@ class ServoCore(Outbox):
                     raise self._fault(f"encoder estimate of drive node {self.node} missing")
                 return
             if self.lockstep:
-                if self.awaiting() == "control" and not self._lost(now):
+                if self.awaiting() == self.control_bus and not self._lost(now):
                     return  # the reference of k-1 awaited, until it is lost
                 enc = self.enc.pop(0)
             else:
@@ -291,7 +291,7 @@ class ServoCore(Outbox):
             self.stale += 1
             acc, hold = None, False
         self.s, out = servo_step(self.p, self.s, ServoInputs(q, q_dot, acc, hold or self.stop_at is not None))
-        self.emit("control", self.cc.joint_state(
+        self.emit(self.control_bus, self.cc.joint_state(
             self.j, k, Q=q, Qd=q_dot, TauDisHat=out.tau_dis_hat, Iq=out.i_q,
             DobActive=int(self.p.dob_enabled and not self.p.torque_mode), Saturated=int(out.saturated),
             AccRefStale=int(out.acc_ref_stale and k > 0), Holding=int(out.holding),
@@ -303,7 +303,7 @@ class ServoCore(Outbox):
         self.holding = out.holding
         if status_due(k):
             self.status_counter += 1
-            self.emit("control", self.cc.node_status(
+            self.emit(self.control_bus, self.cc.node_status(
                 servo_node(self.j), NodeRole.SERVO, NodeState.HOLD if out.holding else NodeState.RUN,
                 k, 0, self.stale, self.status_counter))
         self.t_enc_prev = enc.timestamp

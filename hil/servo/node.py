@@ -44,7 +44,7 @@ class ServoNode(Node):
     def activate(self) -> None:
         """Wait for the controller's heartbeat, then bring the axis up."""
         core = self.core
-        for stage, bus, poll_s in ((Stage.WAIT_CONTROLLER, "control", POLL_S),
+        for stage, bus, poll_s in ((Stage.WAIT_CONTROLLER, self.core.control_bus, POLL_S),
                                    (Stage.BRINGUP, self.core.drive_bus, 0.01)):
             while not self.stop and core.stage is stage:
                 msg = self.bus[bus].recv(timeout=poll_s)
@@ -61,8 +61,8 @@ class ServoNode(Node):
         """Until the last cycle; a stop signal (SIGTERM, Ctrl-C) makes a controlled stop, a
         second one an immediate one."""
         core, lockstep = self.core, self.spec.lockstep
-        on = core.drive_bus
-        drive, control = self.bus[on], self.bus["control"]
+        on, ctl = core.drive_bus, core.control_bus
+        drive, control = self.bus[on], self.bus[ctl]
         while not core.done:
             if self.stop:
                 if self.stop.count > 1:
@@ -77,11 +77,11 @@ class ServoNode(Node):
                         if not is_fresh(msg, core.p.T):  # a stall held us up: take the backlog
                             drain(drive, lambda m: self._feed(on, m))
                         # AccRef(k) cannot precede our JointState(k): none is queued behind (k-1)'s
-                        drain(control, lambda m: self._feed("control", m), until=core.ref_in)
-            elif waiting == "control":  # lockstep: the reference of k-1
+                        drain(control, lambda m: self._feed(ctl, m), until=core.ref_in)
+            elif waiting == ctl:  # lockstep: the reference of k-1
                 msg = control.recv(timeout=self._wait_s())
                 if msg is not None:
-                    self._feed("control", msg)
+                    self._feed(ctl, msg)
             self._poll()
             if self.status.due():
                 self.status.beat(**core.status())

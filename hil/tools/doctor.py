@@ -108,12 +108,13 @@ def _has_cap(caps: int | None, bit: int) -> bool:
 
 
 def _default_buses() -> list[tuple[str, str, bool]]:
-    """(bus name, default channel, fd) of the default config."""
-    from hil.config import BusesConfig
+    """(bus name, default channel, fd) of the buses `hil up`'s default scenario opens (its bus
+    plan and the sim channel)."""
+    from hil import config
 
-    b = BusesConfig()
-    return [("control", b.control.channel, b.control.data_bitrate is not None),
-            ("drive", b.drive.channel, b.drive.data_bitrate is not None)]
+    cfg, _ = config.load("paper-fig15")
+    return [(n, b.channel, b.data_bitrate is not None) for n, b in cfg.buses.all().items()
+            if n in (*cfg.bus_plan(), "sim")]
 
 
 def _vcan_setup(missing: list[tuple[str, bool]]) -> str:

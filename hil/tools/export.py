@@ -36,9 +36,15 @@ from hil.errors import HilError
 from hil.logfile import frames_in_order
 
 FORMATS = ("candump", "asc", "blf", "csv")
-# DESIGN.md: the default SocketCAN interfaces of the two buses
-DEFAULT_INTERFACES = {"control": "vcan0", "drive": "vcan1"}
 BUS_ORDER = ("control", "drive")
+
+
+def _default_interfaces() -> dict[str, str]:
+    """The config's default SocketCAN interface of each bus (DESIGN.md: vcan0 control, vcan1
+    drive; then vcan2 drive1, vcansim the sim channel)."""
+    from hil.config import BusesConfig
+
+    return {name: b.channel for name, b in BusesConfig().all().items()}
 _IFNAME = re.compile(r"^[A-Za-z][A-Za-z0-9_.\-]{0,14}$")  # a Linux interface name (IFNAMSIZ 16)
 
 
@@ -58,21 +64,26 @@ def _writer(fmt: str, out: Path):
 
 def interface_names(buses_meta: dict) -> dict[str, str]:
     """The candump interface name of each bus: the SocketCAN interface the bus ran on, else the
-    DESIGN's default (vcan0 for control, vcan1 for drive), so `canplayer` replays a log onto the
-    interfaces a bench would use without a mapping. A udp bus's channel is a multicast group,
-    not an interface, and gets the default."""
+    config's default (vcan0 control, vcan1 drive, vcan2 drive1, vcansim the sim channel; a further
+    bus the next free vcanN), so `canplayer` replays a log onto the interfaces a bench would use
+    without a mapping. A udp bus's channel is a multicast group, not an interface, and gets the
+    default."""
     names: dict[str, str] = {}
-    extra = 2
+    defaults = _default_interfaces()
+    taken = {str((b or {}).get("channel")) for b in buses_meta.values()} | set(defaults.values())
+    extra = 0
     for bus in sorted(buses_meta, key=_bus_rank):
         b = buses_meta.get(bus) or {}
         chan = str(b.get("channel") or "")
         if b.get("backend") == "socketcan" and _IFNAME.match(chan):
             names[bus] = chan
-        elif bus in DEFAULT_INTERFACES:
-            names[bus] = DEFAULT_INTERFACES[bus]
+        elif bus in defaults:
+            names[bus] = defaults[bus]
         else:
+            while f"vcan{extra}" in taken:
+                extra += 1
             names[bus] = f"vcan{extra}"
-            extra += 1
+            taken.add(names[bus])
     return names
 
 

@@ -36,7 +36,7 @@ from hil.analysis.deviation import joint_series, task_series
 from hil.analysis.dob import dob_series
 from hil.dotted import flatten
 from hil.errors import HilError
-from hil.logfile import CONFIG_YAML, ROBOT_URDF, Log, load
+from hil.logfile import CONFIG_YAML, ROBOT_URDF, SIM_BUS, Log, load
 
 DPI = 150
 SIM_ONLY = ("SimTruth", "SimTick")  # frames the emulator adds; absent with real drives
@@ -448,6 +448,8 @@ def bus_load_windows(rd: RunData) -> dict[str, dict]:
                         frame_bits(fr.data.shape[1], fr.is_fd, fr.is_ext, nominal, data_rate))
     out = {}
     for bus, by_id in sorted(rd.log.buses.items()):
+        if bus == SIM_BUS:
+            continue  # no real bus: it loads none
         bc = rd.bus_cfg.get(bus, {})
         nominal = int(bc.get("bitrate") or 1_000_000)
         data_rate = bc.get("data_bitrate")

@@ -29,8 +29,11 @@ CAN_MTU = 16
 
 
 def udp_group(bus: str) -> str:
-    """The udp backend's default group of a bus: control .10, drive .11, drive<N> .11 + N."""
-    return "239.74.163.10" if bus == "control" else f"239.74.163.{11 + int(bus[5:] or 0)}"
+    """The udp backend's default group of a bus: sim .9, control .10, drive .11, drive<N> .11 + N,
+    control<N> .100 + N."""
+    kind = bus.rstrip("0123456789")
+    n = int(bus[len(kind):] or 0)
+    return f"239.74.163.{ {'sim': 9, 'control': 100 + n if n else 10, 'drive': 11 + n}[kind]}"
 
 
 def kernel_has_af_can() -> bool:

@@ -37,7 +37,7 @@ pytestmark = pytest.mark.vm
 
 REPO = Path(__file__).resolve().parents[2]
 VM_TIMEOUT_S = float(os.environ.get("HIL_VM_TIMEOUT", "1800"))
-BUS_OF = {"vcan0": "control", "vcan1": "drive"}
+BUS_OF = {"vcan0": "control", "vcan1": "drive", "vcan2": "drive1", "vcansim": "sim"}  # the default plan's
 RECORDER_STATUS_ID = 0x700 + 0x21  # NodeStatus (control.dbc, 0x700) + node index 0x21, the recorder
 # Appended to paper-fig15 for the full `hil up` in the VM. Software emulation (TCG, 2 vCPUs,
 # 8 processes) is 10-50x slower than the host, and with the defaults (2 s heartbeat) the run
@@ -143,7 +143,8 @@ def nonroot():
     before = ifaces()
     caps = run(drop + ["grep", "CapEff", "/proc/self/status"], env=env)
     r = run(drop + HIL + ["up", "paper-fig15", "--lockstep", "--bus", "control=socketcan:vcan7",
-                          "--bus", "drive=socketcan:vcan8", "--duration", "0.3",
+                          "--bus", "drive=socketcan:vcan8", "--bus", "drive1=socketcan:vcan9",
+                          "--bus", "sim=socketcan:vcan6", "--duration", "0.3",
                           "--out", str(out / "nonroot")], env=env, timeout=600)
     return {"drop": drop, "ifaces_before": before, "capeff": caps["stdout"].strip(), "run": r,
             "ifaces_after": ifaces()}
@@ -413,7 +414,7 @@ def _mcap_frames(path: Path) -> collections.Counter:
 
     frames = collections.Counter()
     with open(path, "rb") as fh:
-        for _, ch, msg in make_reader(fh).iter_messages(topics=["/can/control", "/can/drive"]):
+        for _, ch, msg in make_reader(fh).iter_messages(topics=[f"/can/{b}" for b in BUS_OF.values()]):
             f = json.loads(msg.data)
             cid = f["id"] | (0x80000000 if f["is_extended"] else 0)
             frames[(ch.topic.removeprefix("/can/"), cid, bool(f["is_fd"]), bytes(f["data"]).hex())] += 1
@@ -466,7 +467,7 @@ def test_doctor_says_socketcan_ready(vm):
 def test_up_without_cap_net_admin_names_the_ip_link_commands(vm):
     s = _step(vm, "nonroot")
     r = s["run"]
-    assert not {"vcan7", "vcan8"} & set(s["ifaces_before"]), s
+    assert not {"vcan6", "vcan7", "vcan8", "vcan9"} & set(s["ifaces_before"]), s
     cap_eff = int(s["capeff"].split()[-1], 16)
     assert not cap_eff >> 12 & 1, f"CAP_NET_ADMIN was not dropped: {s['capeff']}"
     assert r["rc"] not in (0, "timeout", "oserror"), _fmt(r)
@@ -477,17 +478,18 @@ def test_up_without_cap_net_admin_names_the_ip_link_commands(vm):
     for cmd in ("ip link add dev vcan7 type vcan", "ip link set vcan7 mtu 72", "ip link set up vcan7"):
         assert cmd in err, err
     assert "CAP_NET_ADMIN" in err, err
-    assert not {"vcan7", "vcan8"} & set(s["ifaces_after"]), "an interface was created without CAP_NET_ADMIN"
+    assert not {"vcan6", "vcan7", "vcan8", "vcan9"} & set(s["ifaces_after"]), \
+        "an interface was created without CAP_NET_ADMIN"
 
 
-def test_up_creates_vcan0_fd_and_vcan1_and_completes(vm):
+def test_up_creates_its_vcans_fd_and_classic_and_completes(vm):
     s = _step(vm, "up")
     assert s["ifaces_before"] == [], s
     assert s["run"]["rc"] == 0, _fmt(s["run"])
     links = s["links"]
-    assert set(links) == {"vcan0", "vcan1"}, links
-    assert links["vcan0"]["mtu"] == "72", links  # CAN FD
-    assert links["vcan1"]["mtu"] == "16", links  # classic, although vcan's default is 72
+    assert set(links) == set(BUS_OF), links
+    assert links["vcan0"]["mtu"] == links["vcansim"]["mtu"] == "72", links  # CAN FD
+    assert links["vcan1"]["mtu"] == links["vcan2"]["mtu"] == "16", links  # classic, although vcan's default is 72
     for name, ln in links.items():
         assert int(ln["flags"], 16) & 1, f"{name} is not up: {ln}"
 
