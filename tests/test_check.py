@@ -306,8 +306,10 @@ def test_cli_check_uses_the_logs_limits_and_reports_bad_files(log, tmp_path):
     r = run_hil("check", str(log))
     assert r.returncode in (0, 1), r.stderr
     lines = r.stdout.strip().splitlines()
-    assert len(lines) == 5 and all(ln.startswith(("PASS ", "FAIL ")) for ln in lines)
-    assert {ln.split()[1] for ln in lines} >= {"frames.lost", "frames.corrupt", "deviation.joint.elbow.final"}
+    # 3 per-joint finals, lost, corrupt; and the default bus limits, load and RTA, per real bus
+    assert len(lines) == 5 + 2 * 3 and all(ln.startswith(("PASS ", "FAIL ")) for ln in lines)
+    assert {ln.split()[1] for ln in lines} >= {"frames.lost", "frames.corrupt", "deviation.joint.elbow.final",
+                                               "buses.drive1.load_pct", "buses.control.rta.frames_late"}
     # a bad limits file: exit 2, one line naming the entry
     bad = tmp_path / "bad.yaml"
     bad.write_text('- {key: frames.lost, op: "<", value: 0}\n- {key: frames.lost, op: "~", value: 0}\n')

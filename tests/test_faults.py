@@ -24,6 +24,7 @@ CFG, _ = config.load("paper-fig15")
 T = CFG.period_s
 WATCHDOG_S = CFG.emulator.drive.watchdog_timeout_s
 EXIT_S = 0.5
+CHUNK_BYTES = 3 << 19  # 1.5 MiB: past the recorder's first 1 MiB chunk
 
 
 def _children(pid: int) -> dict[int, str]:
@@ -52,6 +53,10 @@ def kill_run(out: Path, role: str, joint: int | None = None) -> tuple[int, float
     b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "8", "--out", str(out)))
     try:
         b.wait_for("hil: running: cycle")  # the cycles are on
+        if role == "recorder":  # a chunk closed first (1 MiB): what a killed recorder keeps, however far it lags
+            deadline = time.monotonic() + 30
+            while sum(p.stat().st_size for p in out.glob("*.mcap")) < CHUNK_BYTES and time.monotonic() < deadline:
+                time.sleep(0.05)
         os.kill(_node_pid(b.p.pid, role, joint), signal.SIGKILL)
         t_kill = time.monotonic()
         b.p.wait(timeout=60)
@@ -132,7 +137,7 @@ def test_killed_emulator_stops_the_bench_and_the_servos_set_idle(tmp_path):
     assert stop["category"] == 0 and rep["faults"]["node"] == "emulator"
     view = LogView(load(path))
     for j in CFG.joints:  # with the drives gone, each servo still commands its axis IDLE
-        fr, sig = view.decoded("drive", f"Axis{j.node_id}_Set_Axis_State")
+        fr, sig = view.decoded(view.drive_bus_of(j.node_id), f"Axis{j.node_id}_Set_Axis_State")
         assert sig["Axis_Requested_State"][fr.t > stop["t_detect_ns"] - int(20e6)].tolist()[-1:] == [1]
 
 

@@ -297,8 +297,9 @@ def test_a_sweep_report_as_the_browser_reads_it(chromium, sweep, tmp_path):
     heads = [th.text() for th in table.find_all("thead")[0].find_all("th")]
     joints = [c for c in sweep["rows"][0] if c.startswith("deviation.joint.") and c.endswith(".max")]
     assert len(joints) == 3 and heads[:2] == ["run", "status"]
-    assert heads[heads.index("set.dob"):] == ["set.dob", *joints, "frames.lost", "buses.control.load_pct",
-                                              "buses.drive.load_pct", "log"]
+    loads = [c for c in sweep["rows"][0] if c.startswith("buses.") and c.endswith(".load_pct") and c.count(".") == 2]
+    assert loads == ["buses.control.load_pct", "buses.drive.load_pct", "buses.drive1.load_pct"]  # the real buses
+    assert heads[heads.index("set.dob"):] == ["set.dob", *joints, "frames.lost", *loads, "log"]
     for tr, row in zip(trs, sweep["rows"]):
         for key in ("set.dob", *joints, "buses.control.load_pct"):
             td = tr.find_all("td", data_key=key)[0]

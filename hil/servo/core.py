@@ -291,15 +291,18 @@ class ServoCore(Outbox):
             self.stale += 1
             acc, hold = None, False
         self.s, out = servo_step(self.p, self.s, ServoInputs(q, q_dot, acc, hold or self.stop_at is not None))
+        # the drive's latest heartbeat first: a drive that reported an error (or left closed
+        # loop) since the last cycle gets no torque from this one
+        cmds = []
+        if self.hb is not None and self.spec.torque_enabled:  # a dry run never arms the axis
+            self.bringup, cmds = self.bringup.step(self.hb, now, self.bringup_timeout)
         self.emit(self.control_bus, self.cc.joint_state(
             self.j, k, Q=q, Qd=q_dot, TauDisHat=out.tau_dis_hat, Iq=out.i_q,
             DobActive=int(self.p.dob_enabled and not self.p.torque_mode), Saturated=int(out.saturated),
             AccRefStale=int(out.acc_ref_stale and k > 0), Holding=int(out.holding),
             DriveFault=int(not self.bringup.torque_allowed), EncoderLate=0))
         self._drive([SetInputTorque(motor_torque(self.p, out.tau_cmd))])
-        if self.hb is not None and self.spec.torque_enabled:  # a dry run never arms the axis
-            self.bringup, cmds = self.bringup.step(self.hb, now, self.bringup_timeout)
-            self._drive(cmds)
+        self._drive(cmds)
         self.holding = out.holding
         if status_due(k):
             self.status_counter += 1
