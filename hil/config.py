@@ -590,8 +590,8 @@ def reference() -> str:
             is_list = "list[" in str(f.annotation)
             for sub in subs:
                 walk(sub, f"{path}[]." if is_list else f"{path}.")
-        if model is BusesConfig:  # its further keys: drive<N>, each a BusConfig as `drive` is
-            rows.append(f"| `{prefix}drive<N>` | BusConfig | none | {_cell(' '.join(BusesConfig.__doc__.split('. ')[1].split()))} |")
+        if model is BusesConfig:  # its further keys: control<N>, drive<N>, each a BusConfig
+            rows.append(f"| `{prefix}control<N>`, `{prefix}drive<N>` | BusConfig | none | {_cell(' '.join(BusesConfig.__doc__.split('. ')[1].split()))} |")
 
     walk(Config, "")
     head = ("# Config reference\n\nEvery key of a bench config (one YAML file, `hil/config.py`), generated "

@@ -1,5 +1,5 @@
-"""The emulator process: `EmulatorCore` on the control bus and every drive bus. It owns the
-bench's clock.
+"""The emulator process: `EmulatorCore` on the control bus, every drive bus and the sim
+channel. It owns the bench's clock.
 
 Lockstep: the core's `poll` runs the cycles as the torques come in; the runner adds flow
 control, so the emulator never runs more than RECORDER_WINDOW cycles ahead of the

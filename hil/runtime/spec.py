@@ -101,8 +101,10 @@ class BenchSpec:
 
     @cached_property
     def codecs(self) -> dict:
-        """Each bus's codec, by bus: the control codec, and on each drive bus one of its axes."""
-        return {**{b: self.control if len(self.control_buses) == 1 else codec.ControlCodec(self.control_db(b), self.data_id)
+        """Each bus's codec, by bus, over that bus's DBC: each control bus's share of the control
+        frames (with one control bus, `control` itself), each drive bus's axes, the sim channel's."""
+        one = len(self.control_buses) == 1
+        return {**{b: self.control if one else codec.ControlCodec(self.control_db(b), self.data_id)
                    for b in self.control_buses},
                 **{b: codec.DriveCodec(self.drive_db(b)) for b in self.drive_buses},
                 **({SIM_BUS: self.sim_codec} if SIM_BUS in self.buses else {})}
@@ -112,10 +114,10 @@ class BenchSpec:
         be opened fails `hil up` with one line before any process starts. Every bus is claimed
         for this process (`busmod.claim`: a second `hil up` on the same bus is refused), and must
         be quiet for `busmod.LISTEN_S` (a frame there is someone else's). Without our emulator
-        (`emulator=False`) the drives are expected to talk: the drive bus is not listened to, and
-        on the control bus what an emulator sends (its NodeStatus) is allowed. The sim channel is
-        a bus of the run only with our emulator."""
-        listen = list(self.buses) if emulator else ["control"]
+        (`emulator=False`) the drives are expected to talk: the drive buses are not listened to,
+        and on the control bus what an emulator sends (its NodeStatus) is allowed. The sim channel
+        is a bus of the run only with our emulator."""
+        listen = list(self.buses) if emulator else self.control_buses
         allow = {} if emulator else {"control": {self.control.message(f"NodeStatus_{codec.NODE_EMULATOR}").frame_id}}
         errors, opened = [], {}
         for name, rb in self.buses.items():  # claimed in one fixed order: of two benches, one wins
