@@ -68,6 +68,7 @@ class EmulatorCore(Outbox):
             for j, lim in zip(cfg.joints, self.plant.tau_lim_motor.tolist())]
         self.by_node = {a.node_id: a for a in self.axes}
         self.bus_of = {j.node_id: j.drive_bus for j in cfg.joints}  # each axis's drive bus
+        self.sc = spec.sim_codec  # built now: never in a cycle's time (a DBC parse and its builders)
         self.rec_id = self.cc.message(f"NodeStatus_{NODE_RECORDER}").frame_id
         # its axes' commands, and RTR requests on the IDs of what it sends only when asked; the
         # IDs it streams (encoder estimates, heartbeats) only where a client may request them
@@ -208,7 +209,7 @@ class EmulatorCore(Outbox):
             return
         k, s, applied = self.truth
         self.truth = None
-        sc = self.spec.sim_codec
+        sc = self.sc
         c = k & 0xFF
         for m in sc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot, TauDis=s.tau_dis):
             self.emit(SIM_BUS, m)

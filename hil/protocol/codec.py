@@ -608,11 +608,13 @@ class ControlCodec(_Codec):
             return base, int(idx)
         return m.name, 0
 
-    def __init__(self, db: Database, data_id: int | None = None):
+    def __init__(self, db: Database, data_id: int | None = None, n_joints: int | None = None):
         # the run's data ID leads every frame's CRC input (not transmitted)
         self._prefix = data_id_bytes(data_id)
         super().__init__(db)
-        self.n_joints = sum(1 for lay in self._by_id.values() if lay.base == "AccRef")
+        # the joints its grouped frames' builders are made for now (a DB without AccRef, the sim
+        # channel's, says how many)
+        self.n_joints = sum(1 for lay in self._by_id.values() if lay.base == "AccRef") if n_joints is None else n_joints
         self.data_id = data_id
         self._acc = self._builders("AccRef", "pos", ("AccRef", "Hold"))
         self._tau = self._builders("TorqueRef", "pos", ("TauRef", "Hold"))

@@ -93,7 +93,7 @@ class BenchSpec:
     @cached_property
     def sim_codec(self) -> codec.ControlCodec:
         """The sim channel's: SimTruth, SimTick (E2E-protected as the control frames are)."""
-        return codec.ControlCodec(codec.resolve_sim_db(self.cfg.n_joints), self.data_id)
+        return codec.ControlCodec(codec.resolve_sim_db(self.cfg.n_joints), self.data_id, self.cfg.n_joints)
 
     @cached_property
     def drive(self) -> codec.DriveCodec:
