@@ -53,13 +53,16 @@ servo: {bringup_timeout_s: 60.0}
 # scenario's 1 kHz the free-running emulator falls behind, integrates the missed periods, and
 # falls further behind (each skipped period costs what a period costs: it never catches up).
 # At 100 Hz it had 10 % to spare, and on a busy host it fell behind too (its log: skipped 8,
-# 22, 41, 93, 166 ... periods, the client's encoder estimates a second apart); at 50 Hz it
-# keeps real time. The encoder PLL is slowed to stay stable at 4 substeps, the heartbeat is
+# 22, 41, 93, 166 ... periods, the client's encoder estimates a second apart); at 50 Hz with
+# 4 substeps it kept real time on 2026-12-18 and fell behind for good on a slower 2026-12-24
+# (skipped 17, 35, 87, ... 1045), so it integrates in 2 substeps, half the ABA calls; slower
+# periods fail ODrive's own velocity and position loops (20 and 33 Hz tried on the host). The
+# encoder PLL is slowed to stay stable at 2 substeps, the heartbeat is
 # ODrive's default 100 ms, and the watchdog is 0.5 s, not 0.1 s (a 100 ms stall of the client
 # under TCG would trip it). On the host the client's checks pass with these settings as they do
 # with the scenario's (tests/test_odrive_client.py).
 ODRIVE_VM_OVERRIDES = {"period_s": 0.02,
-                       "emulator": {"pll_bandwidth": 100.0, "substeps": 4, "heartbeat_period_s": 0.1,
+                       "emulator": {"pll_bandwidth": 50.0, "substeps": 2, "heartbeat_period_s": 0.1,
                                     "drive": {"watchdog_timeout_s": 0.5}}}
 
 
