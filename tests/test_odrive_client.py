@@ -22,13 +22,17 @@ pytestmark = [pytest.mark.multiprocess,
               pytest.mark.skipif(not netns_prefix(), reason="needs unshare -n: the drive and its client "
                                  "must share a private network namespace")]
 
+# paper-fig15 at 200 Hz: a free-running emulator of three axes on a slow 2-core day falls behind
+# at 1 kHz beside the client (and never catches up: each skipped period costs one), so its RTR
+# answers came late; the encoder PLL (200 rad/s) stays stable at 2 substeps
+SCENARIO = "extends: paper-fig15\nperiod_s: 0.005\nemulator: {pll_bandwidth: 200.0, substeps: 2}\n"
 CFG, _ = config.load("paper-fig15")
 DRIVE = BenchSpec.build(CFG, {"*": "udp"}).buses["drive"]  # its group and port
 CLIENT = Path(__file__).with_name("odrive_client.py")
 
 SCRIPT = textwrap.dedent("""
     set -u
-    {py} -m hil.cli node emulator paper-fig15 --bus drive=udp:{group}:{port} --free-run > {out}/emu.out 2>&1 &
+    {py} -m hil.cli node emulator {out}/odrive.yaml --bus drive=udp:{group}:{port} --free-run > {out}/emu.out 2>&1 &
     EMU=$!
     trap 'kill $EMU 2>/dev/null; wait $EMU 2>/dev/null' EXIT
     sleep 2
@@ -42,6 +46,7 @@ SCRIPT = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("odrive")
+    (out / "odrive.yaml").write_text(SCENARIO)
     script = SCRIPT.format(py=sys.executable, out=out, client=CLIENT, group=DRIVE.channel, port=DRIVE.port)
     subprocess.run([*netns_prefix(), "bash", "-c", script], capture_output=True, text=True, timeout=120,
                    start_new_session=True)
@@ -52,7 +57,7 @@ def run(tmp_path_factory):
 def test_a_dbc_client_arms_drives_and_reads_an_emulated_axis(run):
     out, rc = run
     assert rc["client"] == 0, (out / "client.err").read_text()
-    check(json.loads((out / "client.json").read_text()), CFG)
+    check(json.loads((out / "client.json").read_text()), config.load(str(out / "odrive.yaml"))[0])
 
 
 def test_stand_alone_emulator_runs_until_ctrl_c_or_its_duration(run):
