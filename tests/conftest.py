@@ -37,6 +37,7 @@ class Bench:
                                   start_new_session=True)
         self.out: list[str] = []
         self.err: list[str] = []
+        self.err_t: list[float] = []  # when each stderr line was read (time.monotonic)
         self._new_line = threading.Condition()
         self._readers = [threading.Thread(target=self._read, args=(f, buf), daemon=True)
                          for f, buf in ((self.p.stdout, self.out), (self.p.stderr, self.err))]
@@ -47,6 +48,8 @@ class Bench:
         for line in iter(stream.readline, ""):
             with self._new_line:
                 buf.append(line)
+                if buf is self.err:
+                    self.err_t.append(time.monotonic())
                 self._new_line.notify_all()
         with self._new_line:
             self._new_line.notify_all()
@@ -66,6 +69,11 @@ class Bench:
                     pytest.fail(f"no {text!r} on stderr ({'it ended' if ended else f'{timeout:.0f} s'}): "
                                 + "".join(self.err))
                 self._new_line.wait(min(left, 0.5))
+
+    def seen_at(self, text: str) -> float | None:
+        """When the first stderr line holding `text` was read (time.monotonic), if it was."""
+        with self._new_line:
+            return next((t for ln, t in zip(self.err, self.err_t) if text in ln), None)
 
     def wait(self, timeout: float = 180) -> subprocess.CompletedProcess:
         try:

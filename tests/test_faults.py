@@ -49,7 +49,8 @@ def _node_pid(sup: int, role: str, joint: int | None = None) -> int | None:
 
 
 def kill_run(out: Path, role: str, joint: int | None = None) -> tuple[int, float, str, Path]:
-    """A realtime fig15 run with `role` killed (SIGKILL) half a second into its cycles."""
+    """A realtime fig15 run with `role` killed (SIGKILL) as its cycles start: the exit code,
+    the seconds from the kill to the bench's exit line, its stderr and its log."""
     b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "8", "--out", str(out)))
     try:
         b.wait_for("hil: running: cycle")  # the cycles are on
@@ -59,12 +60,13 @@ def kill_run(out: Path, role: str, joint: int | None = None) -> tuple[int, float
                 time.sleep(0.05)
         os.kill(_node_pid(b.p.pid, role, joint), signal.SIGKILL)
         t_kill = time.monotonic()
-        b.p.wait(timeout=60)
-        exit_s = time.monotonic() - t_kill
+        r = b.wait(60)
     except BaseException:
         b.kill()
         raise
-    r = b.wait(60)
+    # the bench's own exit line: the fault seen, the safe stop made, the nodes stopped and the
+    # log finalized (the interpreter's teardown after it takes 0.2-0.4 s more, and is no part of it)
+    exit_s = (b.seen_at("cycles in") or float("inf")) - t_kill
     assert r.stdout.strip(), f"no log path on stdout (exit code {r.returncode}): {r.stderr}"
     return r.returncode, exit_s, r.stderr, Path(r.stdout.strip().splitlines()[-1])
 
