@@ -156,7 +156,10 @@ def main(scale: float = 1.0, hold: float = 1.0) -> None:
     scale, hold = opt["--scale"], opt["--hold"]
     interface, channel = args[0], args[1]
     kw = {"port": int(args[2])} if len(args) > 2 else {}
-    with can.Bus(interface=interface, channel=channel, **kw) as bus:
+    # node 0's frames only (node id << 5 | command), as a client of one axis filters: the
+    # other axes' streams are not its to decode (under TCG it could not keep up with them)
+    node0 = [{"can_id": 0x000, "can_mask": 0x7E0, "extended": False}]
+    with can.Bus(interface=interface, channel=channel, can_filters=node0, **kw) as bus:
         print(json.dumps(session(bus, load_db(), scale=scale, hold=hold), default=float))
 
 

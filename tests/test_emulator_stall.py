@@ -174,6 +174,29 @@ def test_a_torque_read_late_counts_for_its_period_by_when_it_came():
     assert emu.axes[0].input_torque == pytest.approx(0.04)  # for the next period
 
 
+
+def test_a_runner_slower_than_real_time_moves_the_schedule_instead_of_chasing_it():
+    """Each catch-up costs time too: a runner that finds a backlog that has not shrunk since the
+    last catch-up cannot catch up by integrating (each period would cost one), so the schedule
+    moves, logged; a one-off stall's backlog shrinks, and is integrated."""
+    sp, emu = realtime_core()
+    T, t0 = sp.cfg.period_s, emu.t0
+
+    def between_cycles(at: float) -> None:  # the runner's catch-up, before the next sample
+        emu.catch_up(at)
+        assert not emu.sampled
+
+    between_cycles(t0 + 150.5 * T)  # a stall: integrated
+    between_cycles(t0 + 190.5 * T)  # the backlog shrank (40 < 150): integrated
+    assert (emu.k, emu.skipped, emu.slipped) == (190, 190, 0)
+    emu.catch_up(t0 + 190.5 * T)  # caught up
+    between_cycles(t0 + 194.5 * T)  # then slower than real time: 4, 5
+    between_cycles(t0 + 199.5 * T)
+    assert (emu.k, emu.skipped, emu.slipped) == (194, 194, 5) and emu.t0 == pytest.approx(t0 + 5 * T)
+    assert emu.events[-1] == ("slipped", {"cycle": 194, "count": 5, "shift_s": pytest.approx(5 * T)})
+    assert emu.next_wakeup() == pytest.approx(t0 + 199 * T)  # sample 194, on the moved schedule
+    assert emu.status()["misses"] == 199
+
 def test_a_lockstep_timeout_is_judged_after_what_came_before_it():
     """Lockstep: the torques came, but the runner stalled past the lockstep timeout before
     reading them: `behind` says to hand them over first, and the cycle goes on, no fault."""

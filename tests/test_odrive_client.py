@@ -22,10 +22,8 @@ pytestmark = [pytest.mark.multiprocess,
               pytest.mark.skipif(not netns_prefix(), reason="needs unshare -n: the drive and its client "
                                  "must share a private network namespace")]
 
-# paper-fig15 at 200 Hz: a free-running emulator of three axes on a slow 2-core day falls behind
-# at 1 kHz beside the client (and never catches up: each skipped period costs one), so its RTR
-# answers came late; the encoder PLL (200 rad/s) stays stable at 2 substeps
-SCENARIO = "extends: paper-fig15\nperiod_s: 0.005\nemulator: {pll_bandwidth: 200.0, substeps: 2}\n"
+# the scenario as it ships: a free-running emulator at 1 kHz
+SCENARIO = "extends: paper-fig15\n"
 CFG, _ = config.load("paper-fig15")
 DRIVE = BenchSpec.build(CFG, {"*": "udp"}).buses["drive"]  # its group and port
 CLIENT = Path(__file__).with_name("odrive_client.py")

@@ -17,7 +17,8 @@ ground truth on the sim channel (dbc/sim.dbc). It owns the bench's cycle.
 - Realtime (`start`, then `poll` at `next_wakeup()`): sample k at t0 + k T; at mid-period the
   truth of k-1; then the torques of cycle k until T/4 before the next deadline (`cutoff`; an
   axis still late keeps its previous setpoint for the period, counted `late`), and the plant
-  steps. `skip` integrates the periods a stall made it miss, with the held setpoints.
+  steps. `skip` integrates the periods a stall made it miss, with the held setpoints; a
+  runner slower than real time moves the schedule instead (`slip`, logged).
 - Time is judged by when frames arrived, not when they were read: in realtime `msg.timestamp`
   is the frame's arrival on the clock of `poll(now)` (the runner's), each axis's watchdog is
   fed then, and a torque counts for its period if it arrived by the cutoff (one after it is
@@ -45,6 +46,7 @@ from hil.runtime.spec import SIM_BUS, BenchSpec
 FLOW_EVERY = 50  # lockstep: cycles between flow-control checkpoints
 START_S = 0.002  # realtime: from `start` to the first deadline
 LATE_MARGIN = 0.25  # realtime: a cycle's torques count until this many periods before the next deadline
+SLIP_MIN = 3  # realtime: a backlog of this many periods that does not shrink moves the schedule (`slip`)
 
 
 class EmulatorCore(Outbox):
@@ -97,7 +99,8 @@ class EmulatorCore(Outbox):
         self.flow_window: int | None = None  # lockstep: cycles the recorder may trail (None: unbounded)
         self.checkpoint = -1
         self.at_checkpoint = self.waiting_recorder = False
-        self.late = self.skipped = 0
+        self.late = self.skipped = self.slipped = 0
+        self._backlog = 0  # realtime: the periods the last catch-up found due
         self.oversized = 0  # drive frames longer than classic CAN's 8 bytes (possible on udp only)
         # injected faults of the drives (`faults:`): a stuck or dropped-out encoder, a drive error
         T = cfg.period_s
@@ -274,6 +277,7 @@ class EmulatorCore(Outbox):
         self.send_truth()
         self.finished = True
         self.events.append(("done", {"cycle": self.k, "late": self.late, "skipped": self.skipped,
+                                     "slipped": self.slipped,
                                      "malformed": self.malformed()}))
         self._apply_latched()
 
@@ -354,9 +358,31 @@ class EmulatorCore(Outbox):
         return self.cutoff()
 
     def catch_up(self, now: float) -> None:
-        """Realtime, between cycles: more than a period late (a stall), `skip` the periods due."""
-        if self.t0 is not None and not self.sampled:
-            self.skip(int((now - self.t0) / self.cfg.period_s))
+        """Realtime, between cycles: more than a period late (a stall), `skip` the periods due.
+        Integrating them takes time too, so a runner that is slower than real time (a slow or
+        loaded machine) finds more due at each catch-up and would never catch up: when a
+        backlog of SLIP_MIN or more has not shrunk since the last catch-up, the schedule moves
+        instead (`slip`)."""
+        if self.t0 is None or self.sampled:
+            return
+        due = min(int((now - self.t0) / self.cfg.period_s), self.n) - self.k
+        if due <= 0:
+            self._backlog = 0
+            return
+        if self._backlog >= SLIP_MIN and due >= self._backlog:
+            self.slip(due)
+        else:
+            self.skip(self.k + due)
+        self._backlog = due
+
+    def slip(self, count: int) -> None:
+        """Realtime, the runner unable to keep up: the schedule moves `count` periods later
+        (t0 += count T) and the plant does not run them. The robot's time falls behind the
+        wall clock, as a simulator's real-time factor drops below 1; the log says by how much
+        and where (a `slipped` event), and the periods count as misses."""
+        self.events.append(("slipped", {"cycle": self.k, "count": count, "shift_s": count * self.cfg.period_s}))
+        self.t0 += count * self.cfg.period_s
+        self.slipped += count
 
     def _poll_realtime(self, now: float) -> None:
         if self.t0 is None:  # bring-up: the runner has not started the cycles
@@ -438,4 +464,4 @@ class EmulatorCore(Outbox):
 
     def status(self) -> dict:
         return {"state": "done" if self.finished else ("run" if self.running else "bringup"),
-                "cycle": self.k, "misses": self.late + self.skipped}
+                "cycle": self.k, "misses": self.late + self.skipped + self.slipped}

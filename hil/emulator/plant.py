@@ -50,6 +50,7 @@ class Plant:
         cfg, m = self.cfg, self.model
         js = cfg.joints
         self.n = len(js)
+        self._reduced: dict[bytes, tuple] = {}  # `_braked_accel`'s index arrays per set of free joints
         self.gear = np.array([j.gear_ratio for j in js])
         self.dirn = np.array([float(j.direction) for j in js])
         self.J_n = np.array([j.J_n for j in js])
@@ -167,10 +168,7 @@ class Plant:
             else:  # brakes hold the other joints: solve the reduced system exactly
                 a = np.zeros(self.n)
                 if len(free):
-                    M = pin.crba(m, d, self.q)
-                    M = np.triu(M) + np.triu(M, 1).T
-                    b = pin.rnea(m, d, self.q, self.v, np.zeros(self.n))
-                    a[free] = np.linalg.solve(M[np.ix_(free, free)], (tau - b)[free])
+                    a[free] = self._braked_accel(free, tau)
                 self.v[~enabled] = 0.0
                 v = self.v.tolist()
             v = [vi + dt * ai for vi, ai in zip(v, a.tolist())]
@@ -190,6 +188,23 @@ class Plant:
                 pll_vel[i] += ki * err
         self.pll_pos, self.pll_vel = np.array(pll_pos), np.array(pll_vel)
         self.a = a
+
+    def _braked_accel(self, free: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """The free joints' accelerations with the others braked (held at rest):
+        M_ff a_f = tau_f - b_f, b the bias torques. Runs each substep while an axis is not
+        armed (bring-up, or real drives streaming unarmed), so the index arrays are made once
+        per set of free joints: numpy's general helpers (triu, ix_) cost more than the solve."""
+        key = free.tobytes()
+        idx = self._reduced.get(key)
+        if idx is None:
+            rows, cols = free[:, None], free[None, :]
+            idx = self._reduced[key] = (rows, cols, rows <= cols)  # crba fills the upper triangle
+        rows, cols, upper = idx
+        m, d = self.model, self.data
+        M = pin.crba(m, d, self.q)[rows, cols]
+        M = np.where(upper, M, M.T)
+        b = pin.nonLinearEffects(m, d, self.q, self.v)
+        return np.linalg.solve(M, (tau - b)[free])
 
     def energy(self) -> float:
         """Kinetic (links and rotors) plus potential energy; for checks."""
