@@ -23,7 +23,7 @@ BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
 RCVBUF = 64 * 1024 * 1024  # per bus: about 14 s of the control bus (832 B a frame queued) if starved
 DRAIN_S = 1.0  # after stop, until the buses are quiet and at most this long (real drives never are)
-BACKLOG_S = 3.0  # or this long while a backlog from the run is still being worked through
+BACKLOG_S = 60.0  # or this long while a backlog from the run is still being worked through
 COUNT_S = 0.2  # then at most this long counting the frames left unrecorded
 
 
@@ -79,6 +79,8 @@ class RecorderNode(Node):
         self._fds = {b.fileno(): (name, b) for name, b in self.bus.items()}
 
     def _poll(self, timeout: float) -> int:
+        """Record what is queued, up to POLL_MAX frames a bus; the largest batch a bus gave
+        (POLL_MAX: that bus has a backlog)."""
         fds = list(self._fds)
         if self.events_in is not None:
             fds.append(self.events_in.fileno())
@@ -93,7 +95,7 @@ class RecorderNode(Node):
                 record = self.rec.record_frame
                 for frame in frames:
                     record(name, *frame)
-                n += len(frames)
+                n = max(n, len(frames))
             else:
                 self._read_events()
         return n
@@ -130,13 +132,15 @@ class RecorderNode(Node):
             if self.status.due():
                 self.status.beat(**self.core.status())
         # drain what the kernel still holds: until the buses are quiet, and at most DRAIN_S,
-        # since real drives keep streaming after the bench stops; longer (BACKLOG_S) while
-        # polls still come back full, a backlog of the run itself
+        # since real drives keep streaming after the bench stops; while a bus's poll still
+        # comes back full, a backlog of the run itself, up to BACKLOG_S (a lockstep run's is at
+        # most the flow-control window), reporting meanwhile, so the supervisor waits
         t0 = self.clock.now()
         quiet, backlog = 0, True
         while quiet < 3 and self.clock.now() < t0 + (BACKLOG_S if backlog else DRAIN_S):
             n = self._poll(0.02)
             quiet, backlog = (quiet + 1 if n == 0 else 0), n >= POLL_MAX
+            self.status.beat(**self.core.status())  # at its stop, and working: the supervisor waits
         # what a lagging recorder could not take in time is counted, never silently lost
         t_end = self.clock.now() + COUNT_S
         for name, b in self.bus.items():
@@ -147,6 +151,7 @@ class RecorderNode(Node):
         if self.rec is not None:
             for name, b in self.bus.items():
                 self.rec.stats[name].kernel_dropped = int(getattr(b, "rx_dropped", 0))
+            self.status.beat(force=True, **self.core.status())  # finalizing
             self.core.finalize()
             self.status.event("finalized", path=str(self.path),
                               frames={n: s.frames for n, s in self.rec.stats.items()},

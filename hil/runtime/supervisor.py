@@ -24,13 +24,13 @@ from typing import Callable
 from hil.errors import HilError
 from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
-from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, recv_any
+from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, BusGroup
 from hil.runtime.spawn import NodeProcess, fork_node
 from hil.runtime.spec import BenchSpec
 from hil.runtime.stops import StopCategory
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
-RECORDER_GRACE_S = 5.0  # the recorder drains (at most 3.2 s) and finalizes; never cut that short
+RECORDER_GRACE_S = 5.0  # the recorder drains and finalizes: this long, and longer while it still reports
 
 
 def node_env(gated: bool) -> dict[str, str]:
@@ -252,11 +252,18 @@ class Supervisor:
             return False
         return True
 
-    def _terminate(self, procs: list[Proc], grace: float = STOP_GRACE_S) -> None:
+    def _terminate(self, procs: list[Proc], grace: float = STOP_GRACE_S, working: float | None = None) -> None:
+        """SIGTERM, then SIGKILL after `grace`; with `working`, not while a node still reports
+        (a status line within the last `working` seconds): it is still at its stop."""
         for p in procs:
             self._signal(p, signal.SIGTERM)
         deadline = time.monotonic() + grace
-        while any(p.popen.poll() is None for p in procs) and time.monotonic() < deadline:
+
+        def waiting(p: Proc) -> bool:
+            now = time.monotonic()
+            return p.popen.poll() is None and (now < deadline or (working is not None and now - p.last_beat < working))
+
+        while any(waiting(p) for p in procs):
             self._pump(0.02)
         for p in procs:
             if p.popen.poll() is None:
@@ -268,22 +275,22 @@ class Supervisor:
         dc, joints = self.spec.drive, self.spec.cfg.joints
         want = {(j.drive_bus, dc.message(f"Axis{j.node_id}_Heartbeat").frame_id): j.node_id for j in joints}
         buses = {b: self.spec.open(b, [i for (on, i) in want if on == b]) for b in dict.fromkeys(j.drive_bus for j in joints)}
-        seen: set[int] = set()
+        rx, seen = BusGroup(buses), set()
         deadline = time.monotonic() + self.spec.cfg.runtime.drive_timeout_s
         try:
             while seen != set(want.values()) and time.monotonic() < deadline and not self._stop_requested:
-                got = recv_any(buses, 0.05)
+                got = rx.recv(0.05)
                 if got is not None and (got[0], got[1].arbitration_id) in want:
                     seen.add(want[got[0], got[1].arbitration_id])
                 self._pump(0.0)
         finally:
             for bus in buses.values():
                 bus.shutdown()
-        missing = sorted(set(want.values()) - seen)
-        if missing:
-            on = ", ".join(self.spec.buses[b].describe() for b in buses)
+        missing = {b: sorted(n for (on, _), n in want.items() if on == b and n not in seen) for b in buses}
+        if any(missing.values()):
+            on = "; ".join(f"{ids} on {self.spec.buses[b].describe()}" for b, ids in missing.items() if ids)
             raise HilError(
-                f"no heartbeat from drive node ids {missing} on {on} within "
+                f"no heartbeat from drive node ids {on} within "
                 f"{self.spec.cfg.runtime.drive_timeout_s:g} s (seen: {sorted(seen)}); check power, wiring, "
                 "termination, bitrate and each drive's CAN node id")
         self._forward({"event": "drives_found", "node": "supervisor", "axes": sorted(seen)})
@@ -432,7 +439,7 @@ class Supervisor:
                     rec.popen.stdin.close()
                 except OSError:
                     pass
-            self._terminate([rec], RECORDER_GRACE_S)
+            self._terminate([rec], RECORDER_GRACE_S, self.spec.cfg.runtime.heartbeat_timeout_s)
             self._pump(0.0)
         for bus in self.drive_tx.values():
             bus.shutdown()

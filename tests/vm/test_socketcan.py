@@ -299,7 +299,7 @@ def _():
 # A stock ODrive client (tests/odrive_client.py: ODrive's DBC and cantools only) against a
 # stand-alone free-running emulator on vcan1, with candump -L watching the RTR ids of node 0
 # (kernel filters, so it wakes only for the requests and their answers). The client starts
-# right after the emulator, both import meanwhile; its timeouts are scaled for TCG
+# once the emulator is ready; its timeouts are scaled for TCG
 # (ODRIVE_SCALE), its setpoint phases are not. The emulator runs paper-fig15 at 50 Hz
 # (ODRIVE_VM_OVERRIDES, written by the host): at 1 kHz it cannot keep real time here.
 ODRIVE_SCALE = 40
@@ -318,6 +318,12 @@ def _():
     dump = open(out / "odrive_candump.log", "w")
     flt = ",".join(f"{i:03X}:7FF" for i in ODRIVE_RTR_IDS)
     cd = subprocess.Popen(["candump", "-L", "vcan1," + flt], stdout=dump, stderr=subprocess.PIPE, text=True)
+    # the client is a drive's client, not a test of start-up: it starts once the emulator is
+    # ready (its imports took from 20 s to over 80 s under TCG, the client's whole wait)
+    t_ready = time.monotonic() + 600
+    while '"ready"' not in (out / "odrive_emulator.log").read_text() and emu.poll() is None \
+            and time.monotonic() < t_ready:
+        time.sleep(0.5)
     r = run([sys.executable, client, "socketcan", "vcan1", "--scale", str(ODRIVE_SCALE),
              "--hold", str(ODRIVE_HOLD)], timeout=600)
     res = {"client": r, "scale": ODRIVE_SCALE, "emu_running": emu.poll() is None,
