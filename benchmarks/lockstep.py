@@ -34,6 +34,7 @@ from typing import NamedTuple
 import can
 
 import netns
+from hil.logfile.names import bus_kind
 
 SCENARIO = "paper-fig15"  # the bench's scenario: the bare chain has its joints and buses
 N_JOINTS = 3
@@ -52,11 +53,11 @@ class Layout(NamedTuple):
 
     @property
     def drives(self) -> list[str]:
-        return [b for b in self.buses if b.rstrip("0123456789") == "drive"]
+        return [b for b in self.buses if bus_kind(b) == "drive"]
 
     @property
     def controls(self) -> list[str]:
-        return [b for b in self.buses if b.rstrip("0123456789") == "control"]
+        return [b for b in self.buses if bus_kind(b) == "control"]
 
 
 @cache
@@ -124,13 +125,14 @@ def _rt(role, rt):
 
 def _bare_emulator(cycles, ready, go, result, rt):
     """Each cycle: the 3 encoder frames, each on its joint's drive bus; every torque frame, from
-    whichever drive bus (`recv_any`, as the bench's emulator waits); the truth on the sim channel.
+    whichever drive bus (`BusGroup.recv`, as the bench's emulator waits); the truth on the sim channel.
     On the control bus it hears only the recorder, as the bench's."""
-    from hil.runtime.lifecycle import recv_any
+    from hil.runtime.lifecycle import BusGroup
 
     _rt("emulator", rt)
     lay = layout()
     drives = _drives_of_emulator()
+    rx = BusGroup(drives)
     _bus("control", [RECORDER_STATUS])
     sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_tx`
     ready.release()
@@ -141,7 +143,7 @@ def _bare_emulator(cycles, ready, go, result, rt):
             drives[lay.drive[j]].send(_msg((j << 5) | ENC, 8, fd=False))
         got = 0
         while got < N_JOINTS:
-            if recv_any(drives, 2.0) is None:
+            if rx.recv(2.0) is None:
                 raise SystemExit("bare emulator: timeout")
             got += 1
         sim.send(_msg(TRUTH, 64))
@@ -167,16 +169,17 @@ def _bare_servo(j, cycles, ready, go, rt):
 def _bare_controller(cycles, ready, go, rt):
     """Each cycle: every JointState (on one control bus, that bus's recv, as before), then each
     joint's AccRef on its control bus and the monitoring frame on `control`."""
-    from hil.runtime.lifecycle import recv_any
+    from hil.runtime.lifecycle import BusGroup
 
     _rt("controller", rt)
     lay = layout()
     buses = _controls_of_controller()
+    rx = BusGroup(buses)
     ready.release()
     go.wait()
     for _k in range(cycles):
         for _j in range(N_JOINTS):
-            if recv_any(buses, 2.0) is None:
+            if rx.recv(2.0) is None:
                 raise SystemExit("bare controller: timeout")
         for j in range(N_JOINTS):
             buses[lay.control[j]].send(_msg(ACC + j, 8))

@@ -225,7 +225,7 @@ def _rt_emulator(cycles, busy, ready, go, out, rt):
     from the sleep before it until it is sent and 55 after (with --rt); the truth of k-1 at
     mid-period, on the sim channel; the torques of k, from every drive bus, until T/4 before the
     next deadline; a stall's missed periods skipped, as the bench's emulator."""
-    from hil.runtime.lifecycle import Clock, recv_any
+    from hil.runtime.lifecycle import BusGroup, Clock
     from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 
     _name("emulator")
@@ -234,6 +234,7 @@ def _rt_emulator(cycles, busy, ready, go, out, rt):
     calm = min(EMULATOR_BETWEEN_SAMPLES, urgent) if urgent else None
     lay = layout()
     drives = _drives_of_emulator()
+    rx = BusGroup(drives)
     _bus("control", [RECORDER_STATUS])  # the bench's emulator hears only the recorder there
     sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_tx`
     clock = Clock()
@@ -267,7 +268,7 @@ def _rt_emulator(cycles, busy, ready, go, out, rt):
         cutoff = t0 + (k + 1 - LATE_MARGIN) * T
         while got < N_JOINTS:
             left = cutoff - clock.now()
-            one = recv_any(drives, left) if left > 0 else None
+            one = rx.recv(left) if left > 0 else None
             if one is None:
                 late += 1  # the bench holds the previous setpoint of a late axis
                 break
@@ -304,16 +305,17 @@ def _rt_servo(j, ready, stop, rt):
 def _rt_controller(ready, stop, rt):
     """Once every joint's JointState(k) is in (from every control bus): AccRef(k) of each joint on
     its control bus, then the monitoring frame on `control`."""
-    from hil.runtime.lifecycle import recv_any
+    from hil.runtime.lifecycle import BusGroup
 
     _name("controller")
     _rt("controller", rt)
     lay = layout()
     buses = _controls_of_controller()
+    rx = BusGroup(buses)
     ready.release()
     latest, sent = [-1] * N_JOINTS, -1
     while True:
-        one = recv_any(buses, 0.01)
+        one = rx.recv(0.01)
         if one is None:
             if stop.is_set():
                 return

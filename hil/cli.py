@@ -169,10 +169,8 @@ def up(
                    f"{'lockstep' if lockstep else 'realtime'}, {where}, data ID 0x{spec.data_id:04X}",
                    err=True)
         if not quiet:  # what real wires would make of this plan (the udp backend has no wire timing)
-            from hil.analysis.rta import plan_summary, plan_warnings
-
-            say(f"hil: {plan_summary(spec)}", err=True)
-            for line in plan_warnings(spec) if force else ():
+            say(f"hil: {spec.bus_verdict.summary}", err=True)
+            for line in spec.bus_verdict.late:  # refused by `plan` unless --force
                 say(f"hil: warning: {line}", err=True)
         tty = sys.stderr.isatty()
         shown = [-PROGRESS_S]

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from hil import config
 from hil.analysis import load as load_log
 from tests.conftest import netns_prefix
 
@@ -31,6 +32,13 @@ SCRIPT = textwrap.dedent("""
     kill $EMU; wait $EMU 2>/dev/null
     $py -m hil.cli up paper-fig15 --bus udp --no-emulator --enable-torque --duration 0.5 --out {out}/missing \
         > {out}/missing.out 2> {out}/missing.err; echo "missing=$?" >> {out}/rc
+    # the drives on drive, the elbow's drive1 wired elsewhere (another udp port)
+    $py -m hil.cli node emulator paper-fig15 --bus udp --bus drive1=udp::43199 --duration 20 --free-run \
+        > {out}/emu2.out 2>&1 &
+    EMU=$!
+    sleep 1.5
+    $py -m hil.cli up paper-fig15 --bus udp --no-emulator --enable-torque --duration 0.5 --out {out}/one_bus \
+        > {out}/one_bus.out 2> {out}/one_bus.err; echo "one_bus=$?" >> {out}/rc
 """)
 
 
@@ -78,4 +86,15 @@ def test_missing_drives_are_named(runs):
     out, rc, _ = runs
     err = (out / "missing.err").read_text()
     assert rc["missing"] != 0
-    assert "no heartbeat from drive node ids [0, 1, 2]" in err and "Traceback" not in err
+    assert "no heartbeat from drive node ids [0, 1] on drive=udp:" in err and "; [2] on drive1=udp:" in err
+    assert "Traceback" not in err
+
+
+def test_a_drive_bus_without_its_drives_is_named_with_them(runs):
+    """Two drive buses, the drives heard on one: the error names the other bus and its drive."""
+    out, rc, _ = runs
+    err = (out / "one_bus.err").read_text()
+    drive1 = config.load("paper-fig15")[0].buses.drive1.udp_port
+    assert rc["one_bus"] != 0 and "Traceback" not in err
+    assert f"no heartbeat from drive node ids [2] on drive1=udp:239.74.163.12:{drive1} " in err, err
+    assert "(seen: [0, 1])" in err, err

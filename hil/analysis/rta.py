@@ -71,6 +71,7 @@ import math
 from dataclasses import dataclass
 from fractions import Fraction
 
+from hil.logfile.names import bus_kind
 from hil.protocol.counters import STATUS_EVERY_CYCLES  # controller and servo NodeStatus
 
 BASIS = "Davis et al. 2007 revised RTA, worst-case stuffing"
@@ -350,7 +351,7 @@ def bench_frame_sets(dbs: dict, rates: dict[str, tuple[int, int | None]], *, per
         if db is None:
             continue
         br, dr = rates.get(bus, (1_000_000, None))
-        if bus.rstrip("0123456789") == "control":  # control, control<N>
+        if bus_kind(bus) == "control":
             out[bus] = BusSet(control_frames(db, period_s, reference=reference, joint_space=joint_space,
                                              task_path=task_path, n_joints=n_joints), br, dr)
         else:
@@ -430,24 +431,22 @@ def verdict_line(bus: str, rta: dict) -> str:
             + (f": {worst}" if worst else "") + sim)
 
 
-def plan_summary(spec) -> str:
-    """`hil up`'s one line on the run's bus plan: each real bus's worst-case utilization and verdict."""
-    parts = []
+@dataclass(frozen=True)
+class PlanVerdict:
+    """`hil up`'s word on a run's bus plan before it starts (the sim channel is no real bus)."""
+
+    summary: str  # one line: each real bus's worst-case utilization and verdict
+    late: list[str]  # one line a real bus the worst case cannot carry (its `verdict_line`)
+
+
+def plan_verdict(spec) -> PlanVerdict:
+    parts, late = [], []
     for bus, frames in frames_from_spec(spec).items():
         r = analyse_set(frames)
         parts.append(f"{bus} {100 * r.utilization:.0f} % {'schedulable' if r.schedulable else 'NOT schedulable'}")
-    return "buses, worst case (RTA): " + ", ".join(parts)
-
-
-def plan_warnings(spec) -> list[str]:
-    """`hil up`'s word on the run's bus plan before it starts: one line a real bus that the worst
-    case cannot carry (its `verdict_line`). The sim channel is no real bus: not analysed."""
-    out = []
-    for bus, frames in frames_from_spec(spec).items():
-        rta = rta_json(analyse_set(frames))
-        if not rta["schedulable"]:
-            out.append(verdict_line(bus, rta) + f" (hil inspect: buses.{bus}.rta)")
-    return out
+        if not r.schedulable:
+            late.append(verdict_line(bus, rta_json(r)) + f" (hil inspect: buses.{bus}.rta)")
+    return PlanVerdict("buses, worst case (RTA): " + ", ".join(parts), late)
 
 
 REMEDIES = ("split the plan: drives onto another drive bus (joints[].drive_bus, buses.drive<N>), servos onto "

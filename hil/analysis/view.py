@@ -12,7 +12,7 @@ import numpy as np
 from hil.analysis.decode import Signals, decode_all, group_slot, slot_signals
 from hil.analysis.integrity import crc_ok
 from hil.analysis.pairing import CycleClock
-from hil.logfile.names import on_wire_model
+from hil.logfile.names import bus_kind, on_wire_model
 from hil.logfile import SIM_BUS, Frames, bus_dbc, log_buses, Log, data_id_of, is_lockstep, is_realtime, reference_message
 
 
@@ -193,7 +193,7 @@ class LogView:
     @property
     def control_buses(self) -> list[str]:
         """The control buses whose DBC the log has: control, control1, ..."""
-        return [b for b in self.dbs if b.rstrip("0123456789") == "control"]
+        return [b for b in self.dbs if bus_kind(b) == "control"]
 
     @property
     def e2e_buses(self) -> list[str]:

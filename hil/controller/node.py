@@ -4,7 +4,7 @@ the clock and the waiting; every decision is the core's."""
 from __future__ import annotations
 
 from hil.controller.core import ControllerCore
-from hil.runtime.lifecycle import Node, drain_all, is_fresh, recv_any
+from hil.runtime.lifecycle import BusGroup, Node, is_fresh
 from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 
@@ -24,6 +24,7 @@ class ControllerNode(Node):
         self.plan.gate_inbox(self.core, self.clock.now)
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
         self._buses += list(self.bus.values())
+        self.rx = BusGroup(self.bus)
         self.send_now(self.core, self.bus, self.plan)  # each AccRef out as it is made
 
     def _poll(self) -> None:
@@ -34,7 +35,7 @@ class ControllerNode(Node):
         """(bus, frame) of the next JointState on any control bus, or None by the core's wakeup."""
         wake = self.core.next_wakeup()
         left = limit if wake is None else min(limit, max(0.0, wake - self.clock.now()))
-        return recv_any(self.bus, left)
+        return self.rx.recv(left)
 
     def activate(self) -> None:
         """Heartbeat until the first JointState arrives: the servos wait for it to enable."""
@@ -56,7 +57,7 @@ class ControllerNode(Node):
             if got is not None:
                 core.on_frame(*got)
                 if not self.spec.lockstep and not is_fresh(got[1], core.T):  # we are late: skip to the newest
-                    drain_all(self.bus, core.on_frame)
+                    self.rx.drain(core.on_frame)
             if self.status.due():  # built only when due: after a cycle's last JointState, the step is next
                 self.status.beat(**core.status())
         self.status.beat(force=True, **core.status())

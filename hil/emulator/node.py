@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 
 from hil.emulator.core import EmulatorCore
-from hil.runtime.lifecycle import Node, drain, drain_all, recv_any
+from hil.runtime.lifecycle import BusGroup, Node, drain
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import SIM_BUS, BenchSpec
@@ -47,7 +47,7 @@ class EmulatorNode(Node):
         if SIM_BUS in self.spec.buses:  # its sim-only frames: sent, never received
             self.bus[SIM_BUS] = self.spec.open_tx(SIM_BUS)
         self._buses += list(self.bus.values())
-        self.drives = {name: b for name, b in self.bus.items() if name in self.spec.drive_buses}  # its axes' buses
+        self.drives = BusGroup({name: b for name, b in self.bus.items() if name in self.spec.drive_buses})  # its axes' buses
         self.send_now(self.core, self.bus, self.plan)  # each axis's estimate out as it is made
 
     def _flush(self) -> None:
@@ -66,11 +66,11 @@ class EmulatorNode(Node):
         self._take("control", msg)
 
     def _drain_drives(self) -> None:
-        drain_all(self.drives, self._take)
+        self.drives.drain(self._take)
 
     def _recv_drive(self, timeout: float) -> None:
         """Wait up to `timeout` for a frame on any drive bus, and hand it over."""
-        got = recv_any(self.drives, timeout)
+        got = self.drives.recv(timeout)
         if got is not None:
             self._take(*got)
 

@@ -28,6 +28,12 @@ ROBOT_URDF = "robot.urdf"
 CLASSIC_BUSES = ("control", "drive")  # the buses of a log whose run metadata names none
 
 
+def bus_kind(bus: str) -> str:
+    """What a bus is by its name: "control" (control, control<N>), "drive" (drive, drive<N>)
+    or "sim"."""
+    return bus.rstrip("0123456789")
+
+
 def bus_dbc(bus: str) -> str:
     """The DBC attachment of a bus: control.dbc, drive.dbc, drive<N>.dbc, sim.dbc."""
     return f"{bus}.dbc"

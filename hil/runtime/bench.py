@@ -22,7 +22,8 @@ def plan(cfg: Config, *, engine: str = "processes", bus_specs: dict[str, str] | 
     (processes engine) every bus opened once and claimed, so a bad choice is one error before
     anything starts. The in-process engine is lockstep by nature. A run gets a fresh random E2E
     data ID unless one is given. A plan whose worst-case bus timing (`hil.analysis.rta`) cannot
-    meet its deadlines is refused, naming the frames and the remedies, unless `force`."""
+    meet its deadlines is refused, naming the frames and the remedies, unless `force`; the
+    verdict is the spec's `bus_verdict`."""
     from hil.kinematics import check_robot
     from hil.protocol.codec import new_data_id
 
@@ -39,12 +40,12 @@ def plan(cfg: Config, *, engine: str = "processes", bus_specs: dict[str, str] | 
     spec = BenchSpec.build(cfg, bus_specs or {}, lockstep=(lockstep or engine == "inproc") and not wire,
                            torque_enabled=torque_enabled, rt=rt, sim=emulator,
                            data_id=new_data_id() if data_id is None else data_id)
-    if not force:
-        from hil.analysis.rta import REMEDIES, plan_warnings
+    from hil.analysis.rta import REMEDIES, plan_verdict
 
-        if late := plan_warnings(spec):
-            raise HilError(f"the bus plan cannot meet its deadlines: {'; '.join(late)}. Remedies: {REMEDIES}; "
-                           "--force runs it anyway")
+    spec.bus_verdict = plan_verdict(spec)
+    if spec.bus_verdict.late and not force:
+        raise HilError(f"the bus plan cannot meet its deadlines: {'; '.join(spec.bus_verdict.late)}. "
+                       f"Remedies: {REMEDIES}; --force runs it anyway")
     if engine == "processes":
         spec.probe(emulator=emulator)  # a bus in use is refused; real drives are expected to talk on theirs
     return spec

@@ -121,36 +121,45 @@ def drain(bus: can.BusABC, handle: Callable[[can.Message], None], limit: int = 1
     return n
 
 
-def recv_any(buses: Mapping[str, can.BusABC], timeout: float) -> tuple[str, can.Message] | None:
-    """The next frame of any of `buses` (name, frame), waiting up to `timeout`. One bus waits
-    in its own recv; several in one select() on their sockets (socketcan's and udp's fileno),
-    or, where an interface has none, in turns of 1 ms."""
-    if len(buses) == 1:
-        [(name, bus)] = buses.items()
-        msg = bus.recv(timeout=timeout)
-        return None if msg is None else (name, msg)
-    try:
-        fds = {bus.fileno(): name for name, bus in buses.items()}
-    except (NotImplementedError, AttributeError):
-        fds = None
-    deadline = time.monotonic() + max(0.0, timeout)
-    while True:
-        if fds is not None:
-            ready, _, _ = select.select(list(fds), [], [], max(0.0, deadline - time.monotonic()))
-            names = [fds[fd] for fd in ready]
-        else:
-            names = list(buses)
-        for name in names:
-            msg = buses[name].recv(timeout=0.0 if fds is not None else 0.001 / len(buses))
-            if msg is not None:
-                return name, msg
-        if time.monotonic() >= deadline:
-            return None
+class BusGroup:
+    """Several buses a node waits on together, by name: their sockets resolved once, for the
+    wait loops that run every period."""
 
+    def __init__(self, buses: Mapping[str, can.BusABC]):
+        self.buses = dict(buses)
+        try:  # socketcan's and udp's fileno; an interface without one is polled in turns
+            self.fds: dict[int, str] | None = {bus.fileno(): name for name, bus in self.buses.items()}
+        except (NotImplementedError, AttributeError):
+            self.fds = None
+        self._fd_list = list(self.fds or ())
+        self._one = next(iter(self.buses.items())) if len(self.buses) == 1 else None
 
-def drain_all(buses: Mapping[str, can.BusABC], handle: Callable[[str, can.Message], None]) -> int:
-    """`drain` of several buses: every frame already queued on each, `handle(name, frame)`."""
-    return sum(drain(bus, lambda m, name=name: handle(name, m)) for name, bus in buses.items())
+    def recv(self, timeout: float) -> tuple[str, can.Message] | None:
+        """The next frame of any bus (name, frame), waiting up to `timeout`: one bus in its own
+        recv, several in one select() on their sockets, or where an interface has none, in
+        turns of 1 ms."""
+        if self._one is not None:
+            name, bus = self._one
+            msg = bus.recv(timeout=timeout)
+            return None if msg is None else (name, msg)
+        fds, buses = self.fds, self.buses
+        deadline = time.monotonic() + max(0.0, timeout)
+        while True:
+            if fds is not None:
+                ready, _, _ = select.select(self._fd_list, [], [], max(0.0, deadline - time.monotonic()))
+                names = [fds[fd] for fd in ready]
+            else:
+                names = list(buses)
+            for name in names:
+                msg = buses[name].recv(timeout=0.0 if fds is not None else 0.001 / len(buses))
+                if msg is not None:
+                    return name, msg
+            if time.monotonic() >= deadline:
+                return None
+
+    def drain(self, handle: Callable[[str, can.Message], None]) -> int:
+        """`drain` of each bus: every frame already queued, `handle(name, frame)`."""
+        return sum(drain(bus, lambda m, name=name: handle(name, m)) for name, bus in self.buses.items())
 
 
 def is_fresh(msg: can.Message, period_s: float) -> bool:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import can
 
@@ -13,6 +14,9 @@ from hil.protocol import codec
 from hil.config import Config
 from hil.errors import BusError
 from hil.logfile.names import SIM_BUS
+
+if TYPE_CHECKING:
+    from hil.analysis.rta import PlanVerdict
 
 SEND_ONLY_ID = 0x7FF  # the filter of a send-only handle: an ID no bench node sends
 
@@ -26,6 +30,7 @@ class BenchSpec:
     rt: bool = False
     data_id: int | None = None  # the run's E2E data ID (`hil up` picks one); None: the pre-data-ID CRC
     sim: bool = True  # the emulator runs: its sim channel is a bus of the run
+    bus_verdict: PlanVerdict | None = None  # the worst-case bus timing, once planned (`hil.runtime.bench.plan`)
 
     @classmethod
     def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> "BenchSpec":

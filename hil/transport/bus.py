@@ -23,6 +23,7 @@ import can
 
 from hil.config import BusConfig
 from hil.errors import BusError
+from hil.logfile.names import bus_kind
 
 CAN_FD_MTU = 72
 CAN_MTU = 16
@@ -31,7 +32,7 @@ CAN_MTU = 16
 def udp_group(bus: str) -> str:
     """The udp backend's default group of a bus: sim .9, control .10, drive .11, drive<N> .11 + N,
     control<N> .100 + N."""
-    kind = bus.rstrip("0123456789")
+    kind = bus_kind(bus)
     n = int(bus[len(kind):] or 0)
     return f"239.74.163.{ {'sim': 9, 'control': 100 + n if n else 10, 'drive': 11 + n}[kind]}"
 
