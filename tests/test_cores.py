@@ -246,6 +246,18 @@ def test_emulator_latches_a_command_that_follows_the_periods_torque():
     assert tick["Applied"] == 0b111  # period 0 ran with every axis that answered it
 
 
+def test_simtick_says_which_of_twelve_axes_applied_torque():
+    """SimTick's Applied is a bit an axis (16 in sim.dbc): the ninth to the twelfth too."""
+    sp = BenchSpec.build(one_drive_bus(config.load("dual-arm12")[0]), {"*": "udp"}, lockstep=True)
+    emu = EmulatorCore(sp)
+    arm(sp, emu, 0.0)
+    emu.take()
+    for j in sp.cfg.joints:
+        feed(emu, "drive", sp.drive.set_input_torque(j.node_id, 0.0), 1e-3)
+    tick = dict(decoded(sp.sim_codec, [f for f in emu.take() if f[0] == "sim"]))["SimTick"]
+    assert emu.k == 1 and tick["Applied"] == (1 << 12) - 1
+
+
 def test_emulator_never_applies_a_malformed_drive_frame_and_counts_it():
     """ODrive's CANSimple has no CRC: a command too short for its signals, or longer than
     classic CAN carries, is never applied; the axis counts the short one (it feeds the

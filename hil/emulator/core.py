@@ -40,6 +40,7 @@ from hil.errors import DecodeError, NodeFault
 from hil.kinematics import load_model
 from hil.protocol.cansimple import command_of
 from hil.protocol.codec import CAN_CLASSIC_MAX, NODE_RECORDER
+from hil.protocol.counters import counter
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import SIM_BUS, BenchSpec
 
@@ -213,7 +214,7 @@ class EmulatorCore(Outbox):
         k, s, applied = self.truth
         self.truth = None
         sc = self.sc
-        c = k & 0xFF
+        c = counter(k)
         for m in sc.grouped("SimTruth", c, QTrue=s.q, QdTrue=s.q_dot, TauDis=s.tau_dis):
             self.emit(SIM_BUS, m)
         self.emit(SIM_BUS, sc.encode("SimTick", {"Cycle": k, "Applied": applied}, c))
@@ -258,7 +259,7 @@ class EmulatorCore(Outbox):
         self.plant.step(np.array(tau), np.array(armed))
         for a, p, v, t in zip(self.axes, self.plant.pll_pos.tolist(), self.plant.pll_vel.tolist(), tau):
             a.observe(p, v, t)
-        return sum(1 << j for j, on in enumerate(armed) if on) & 0xFF
+        return sum(1 << j for j, on in enumerate(armed) if on)
 
     def skip(self, due: int) -> None:
         """Realtime, more than a period late (the machine stalled us): the robot kept moving,
