@@ -9,7 +9,7 @@ from firmware_sim.odrive import AxisState, ControlMode
 from hil import config
 from hil.emulator.core import EmulatorCore
 from hil.errors import ConfigError, DecodeError
-from hil.runtime.faults import BABBLE_ID, FaultPlan
+from hil.runtime.faults import BABBLE_ID, FaultPlan, Faulted, faulted
 from hil.runtime.spec import BenchSpec
 from tests.conftest import one_drive_bus
 
@@ -62,6 +62,32 @@ def test_babble_floods_the_top_priority_id_for_its_duration_from_its_node_only()
     per_cycle = [len([m for _, m in plan.outgoing([], cycle=k) if m.arbitration_id == BABBLE_ID])
                  for k in range(3, 10)]
     assert per_cycle == [0, 0, 4, 4, 4, 0, 0]
+
+
+def test_a_core_off_the_bus_hears_nothing_and_sends_nothing_then_rejoins():
+    """bus_off around the emulator core (`Faulted`): for its window, frames to it are lost and
+    counted, what it makes (taken, or sent at once) never leaves; the plan's events join the
+    core's. A node without faults gets its core as it is."""
+    sp = spec_with([{"kind": "bus_off", "node": "emulator", "at_cycle": 0, "duration_s": 0.01}])
+    t = [0.0]
+    emu = faulted(EmulatorCore(sp), sp, lambda: t[0])
+    assert isinstance(emu, Faulted) and faulted(EmulatorCore(sp), spec_with([]), lambda: 0.0).__class__ is EmulatorCore
+    node = sp.cfg.joints[0].node_id
+    emu.on_frame("drive", sp.drive.set_axis_state(node, AxisState.CLOSED_LOOP_CONTROL))
+    assert emu.plan.lost_off_bus == 1 and emu.axes[0].state != AxisState.CLOSED_LOOP_CONTROL  # never heard
+    emu.emit("drive", sp.drive.set_input_torque(node, 0.0))  # stands in for a frame the core makes
+    assert emu.take() == [] and ("fault_injected", {"kind": "bus_off", "target": "emulator", "cycle": 0,
+                                                    "duration_s": 0.01}) in emu.events
+    sent = []
+    emu.send_now = lambda bus, msg: sent.append(msg)
+    emu.emit("drive", sp.drive.set_input_torque(node, 0.0))
+    assert sent == [] and emu.plan.lost_off_bus == 3
+    t[0] = 0.02  # rejoined
+    emu.on_frame("drive", sp.drive.set_controller_mode(node, ControlMode.TORQUE_CONTROL, 1))
+    emu.on_frame("drive", sp.drive.set_axis_state(node, AxisState.CLOSED_LOOP_CONTROL))
+    torque = sp.drive.set_input_torque(node, 0.0)
+    emu.emit("drive", torque)
+    assert emu.axes[0].torque_enabled and sent[-1] is torque and emu.plan.lost_off_bus == 3
 
 
 def test_a_stuck_encoder_freezes_its_estimate_for_its_window():
@@ -132,9 +158,8 @@ def test_bus_off_loses_both_ways_for_its_duration_on_the_nodes_clock_then_rejoin
 
         def on_frame(self, bus, msg):
             heard.append(msg)
-    core = Core()
     now = [0.0]
-    plan.gate_inbox(core, lambda: now[0])
+    core = Faulted(Core(), plan, lambda: now[0])
     assert len(plan.outgoing(acc_refs(sp, 1), cycle=9, now=0.0)) == 1  # not yet
     core.on_frame("control", acc_refs(sp, 1)[0][1])
     assert len(heard) == 1

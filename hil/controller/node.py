@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from hil.controller.core import ControllerCore
 from hil.runtime.lifecycle import BusGroup, Node, is_fresh
-from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 
 POLL_S = 0.01  # a stop signal is seen within this
@@ -19,17 +18,15 @@ class ControllerNode(Node):
         self.spec = spec
 
     def configure(self) -> None:
-        self.core = ControllerCore(self.spec)
-        self.plan = FaultPlan(self.spec, self.name)
-        self.plan.gate_inbox(self.core, self.clock.now)
+        self.core = self.with_faults(ControllerCore(self.spec), self.spec)
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
         self._buses += list(self.bus.values())
         self.rx = BusGroup(self.bus)
-        self.send_now(self.core, self.bus, self.plan)  # each AccRef out as it is made
+        self.send_now(self.core, self.bus)  # each AccRef out as it is made
 
     def _poll(self) -> None:
         self.core.poll(self.clock.now())
-        self.flush(self.core, self.bus, self.plan)
+        self.flush(self.core, self.bus)
 
     def _recv(self, limit: float):
         """(bus, frame) of the next JointState on any control bus, or None by the core's wakeup."""

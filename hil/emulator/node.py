@@ -19,7 +19,6 @@ import time
 from hil.emulator.core import EmulatorCore
 from hil.runtime.lifecycle import BusGroup, Node, drain
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
-from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import SIM_BUS, BenchSpec
 
 RECORDER_WINDOW = 400  # lockstep: cycles the emulator may run ahead of the recorder
@@ -39,19 +38,17 @@ class EmulatorNode(Node):
         self.forever = forever  # stand-alone without --duration: run until Ctrl-C
 
     def configure(self) -> None:
-        self.core = EmulatorCore(self.spec, self.free_run, self.forever)
+        self.core = self.with_faults(EmulatorCore(self.spec, self.free_run, self.forever), self.spec)
         self.core.flow_window = RECORDER_WINDOW
-        self.plan = FaultPlan(self.spec, self.name)
-        self.plan.gate_inbox(self.core, self.clock.now)
         self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
         if SIM_BUS in self.spec.buses:  # its sim-only frames: sent, never received
             self.bus[SIM_BUS] = self.spec.open_tx(SIM_BUS)
         self._buses += list(self.bus.values())
         self.drives = BusGroup({name: b for name, b in self.bus.items() if name in self.spec.drive_buses})  # its axes' buses
-        self.send_now(self.core, self.bus, self.plan)  # each axis's estimate out as it is made
+        self.send_now(self.core, self.bus)  # each axis's estimate out as it is made
 
     def _flush(self) -> None:
-        self.flush(self.core, self.bus, self.plan)
+        self.flush(self.core, self.bus)
 
     def _take(self, bus: str, msg) -> None:
         """Hand a received frame to the core with its arrival time on this node's clock. The

@@ -7,13 +7,15 @@ frames and the sender's cycle in, frames out; both engines run it on every node'
 - corrupt: they get their first byte inverted, so their E2E CRC fails: a receiver must count
   them and never apply them;
 - bus_off: the node falls off the bus for `duration_s` of its clock, from its cycle on:
-  what it sends is lost and it hears nothing (`gate_inbox`); then it rejoins;
+  what it sends is lost and it hears nothing; then it rejoins;
 - babble: the node floods `frames_per_cycle` frames of the highest-priority 11-bit ID,
   which no DBC message has, for `duration_s`: the bus load shows it, receivers filter it.
 
 The other kinds act elsewhere: kill in the node's runner (`crash_at`; the recorder's, which
 has no cycles, in the supervisor); encoder_stuck, encoder_dropout and drive_error in the
 emulated drives (`hil.emulator.core`).
+
+`Faulted` puts a node's plan around its core, as a core itself, for both engines' runners.
 
 A kill, and an encoder dropout in lockstep (a missing input is a timeout and a fault), end
 the run: `stopping_nodes` names the node whose stop is then the expected response.
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import random
 import zlib
+from typing import Callable
 
 import can
 
@@ -62,10 +65,6 @@ class FaultPlan:
         self.lost_off_bus = 0  # frames it could not send, or never heard, while off the bus
         self.events: list[tuple[str, dict]] = []
         self.active = bool(self.hits or self.babble or self.off)
-        # kill: the node's own crash (SIGKILL) at this cycle of its own, so a lockstep run is
-        # killed at the same frame every time (the runner acts on it: `Node.flush`)
-        self.crash_at = min((f.start_cycle(T) for f in cfg.faults if f.kind == "kill" and f.node == node),
-                            default=None)
 
     def off_bus(self, cycle: int, now: float) -> bool:
         """The node is off the bus (bus_off): its frames are lost both ways."""
@@ -81,20 +80,6 @@ class FaultPlan:
         self._off_until = None
         self.events.append(("bus_rejoined", {"node": self.node, "cycle": cycle, "lost": self.lost_off_bus}))
         return self.off_bus(cycle, now)
-
-    def gate_inbox(self, core, now) -> None:
-        """With a bus_off fault, `core.on_frame` hears nothing while the node is off the bus
-        (`now()`: the runner's clock)."""
-        if not self.off:
-            return
-        on_frame = core.on_frame
-
-        def gated(bus: str, msg: can.Message) -> None:
-            if self.off_bus(core.k, now()):
-                self.lost_off_bus += 1
-            else:
-                on_frame(bus, msg)
-        core.on_frame = gated
 
     def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int,
                  now: float = 0.0) -> list[tuple[str, can.Message]]:
@@ -138,3 +123,55 @@ class FaultPlan:
             if self.rng.random() < f.probability:
                 return f
         return None
+
+
+class Faulted:
+    """A core with its node's injected faults around it, and a core itself: what it hears
+    passes the bus-off gate, what it sends (taken, or sent at once) passes `outgoing`, and
+    the plan's events join the core's. Everything else is the core's own."""
+
+    _OWN = frozenset(("core", "plan", "_now"))
+
+    def __init__(self, core, plan: FaultPlan, now: Callable[[], float]):
+        object.__setattr__(self, "core", core)
+        object.__setattr__(self, "plan", plan)
+        object.__setattr__(self, "_now", now)
+
+    def on_frame(self, bus: str, msg: can.Message) -> None:
+        if self.plan.off_bus(self.core.k, self._now()):
+            self.plan.lost_off_bus += 1
+        else:
+            self.core.on_frame(bus, msg)
+
+    def take(self) -> list[tuple[str, can.Message]]:
+        core, plan = self.core, self.plan
+        frames = plan.outgoing(core.take(), core.k, self._now())
+        core.events += plan.events
+        plan.events.clear()
+        return frames
+
+    def __getattr__(self, name: str):
+        return getattr(self.core, name)
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "send_now" and value is not None:  # each frame at once, through the plan
+            core, plan, now, send = self.core, self.plan, self._now, value
+
+            def value(bus: str, msg: can.Message) -> None:
+                for b, m in plan.outgoing([(bus, msg)], core.k, now()):
+                    send(b, m)
+        setattr(self.core, name, value)
+
+
+def crash_cycle(spec: BenchSpec, node: str) -> int | None:
+    """kill: the node's own crash (SIGKILL) at this cycle of its own, so a lockstep run is
+    killed at the same frame every time (its runner acts on it: `Node.flush`)."""
+    T = spec.cfg.period_s
+    return min((f.start_cycle(T) for f in spec.cfg.faults if f.kind == "kill" and f.node == node), default=None)
+
+
+def faulted(core, spec: BenchSpec, now: Callable[[], float]):
+    """`core` inside its node's fault plan (`Faulted`), or as it is when the plan injects
+    nothing into its frames: the fault-free path costs nothing."""
+    plan = FaultPlan(spec, core.name)
+    return Faulted(core, plan, now) if plan.active else core

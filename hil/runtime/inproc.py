@@ -42,7 +42,7 @@ from hil.emulator.core import EmulatorCore
 from hil.errors import HilError, NodeFault
 from hil.logfile.names import LOCKSTEP, REALTIME, WIRE_MODEL
 from hil.recorder.forked import ForkedRecorder
-from hil.runtime.faults import FaultPlan, stopping_nodes
+from hil.runtime.faults import faulted, stopping_nodes
 from hil.runtime.spec import SIM_BUS, BenchSpec
 from hil.runtime.stops import StopCategory
 from hil.runtime.supervisor import RunResult
@@ -64,15 +64,12 @@ class InprocEngine:
         buses = {n: dataclasses.replace(rb, backend="inproc", channel="memory", port=0, notice="")
                  for n, rb in spec.buses.items()}
         self.spec = spec = dataclasses.replace(spec, buses=buses)
-        self.emulator = EmulatorCore(spec)
-        self.servos = [ServoCore(spec, j) for j in range(spec.cfg.n_joints)]
-        self.controller = ControllerCore(spec)
-        self.cores = [self.emulator, *self.servos, self.controller]  # the processes engine's start order
         if any(f.kind == "kill" for f in spec.cfg.faults):
             raise HilError("a kill fault needs --engine processes: one process a node, to kill")
-        self.plans = {c.name: FaultPlan(spec, c.name) for c in self.cores}
-        for core in self.cores:
-            self.plans[core.name].gate_inbox(core, lambda: self.now)
+        cores = [EmulatorCore(spec), *(ServoCore(spec, j) for j in range(spec.cfg.n_joints)), ControllerCore(spec)]
+        # the processes engine's start order; each inside its injected faults
+        self.cores = [faulted(c, spec, lambda: self.now) for c in cores]
+        self.emulator, *self.servos, self.controller = self.cores
         self.routes: dict[tuple[str, int], list] = {}
         for core in self.cores:
             for bus, ids in core.subscriptions.items():
@@ -96,9 +93,6 @@ class InprocEngine:
 
     def _collect(self, core) -> None:
         out = core.take()
-        plan = self.plans[core.name]
-        if plan.active:
-            out = plan.outgoing(out, core.k, self.now)
         if out and self.wires is not None:  # onto the wires, at the time it acted
             for bus, msg in out:
                 if bus in self.wires:
@@ -107,11 +101,10 @@ class InprocEngine:
                     self.queue.append((bus, msg))
         elif out:
             self.queue.extend(out)
-        if core.events or plan.events:
-            for events in (core.events, plan.events):
-                for name, fields in events:
-                    self._event(core.name, name, fields)
-                events.clear()
+        if core.events:
+            for name, fields in core.events:
+                self._event(core.name, name, fields)
+            core.events.clear()
 
     def _poll(self, core) -> None:
         core.poll(self.now)

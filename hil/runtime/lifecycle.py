@@ -200,6 +200,7 @@ class Node:
         self._buses: list[can.BusABC] = []
         self._shut = False
         self.cycle = 0
+        self.crash_at: int | None = None  # an injected kill's cycle (`with_faults`)
         self.rt = False  # --rt: SCHED_FIFO, affinity and locked memory where permitted
         # start-up phases (monotonic): the interpreter up (`hil.cli.STARTED`), the node built
         # (imports, config, DBCs), then ready (buses open)
@@ -218,35 +219,31 @@ class Node:
 
     def deactivate(self) -> None: ...
 
-    def send_now(self, core, buses: dict[str, can.BusABC], plan=None) -> None:
-        """From now on each frame the core makes goes on its bus at once (through the run's
-        injected faults, `plan`), not at the next `flush` (`Outbox.send_now`)."""
-        if plan is None or not plan.active:
-            core.send_now = lambda bus, msg: buses[bus].send(msg)
-            return
-        now = self.clock.now
+    def with_faults(self, core, spec):
+        """The node's core inside the run's injected faults for it (`hil.runtime.faults`), and
+        the cycle of its injected kill, if any."""
+        from hil.runtime.faults import crash_cycle, faulted
 
-        def send(bus: str, msg: can.Message) -> None:
-            for b, m in plan.outgoing([(bus, msg)], core.k, now()):
-                buses[b].send(m)
-        core.send_now = send
+        self.crash_at = crash_cycle(spec, self.name)
+        return faulted(core, spec, self.clock.now)
 
-    def flush(self, core, buses: dict[str, can.BusABC], plan=None) -> None:
-        """Send what the core has still to send (through the run's injected faults, `plan`),
-        and report its events."""
-        if plan is not None and plan.crash_at is not None and core.k >= plan.crash_at:
+    @staticmethod
+    def send_now(core, buses: dict[str, can.BusABC]) -> None:
+        """From now on each frame the core makes goes on its bus at once, not at the next
+        `flush` (`Outbox.send_now`)."""
+        core.send_now = lambda bus, msg: buses[bus].send(msg)
+
+    def flush(self, core, buses: dict[str, can.BusABC]) -> None:
+        """Send what the core has still to send, and report its events."""
+        if self.crash_at is not None and core.k >= self.crash_at:
             # an injected kill: said first (the supervisor logs it), then the crash itself
             self.status.event("fault_injected", kind="kill", target=self.name, cycle=core.k)
             os.kill(os.getpid(), signal.SIGKILL)
-        frames = core.take()
-        if plan is not None and plan.active:
-            frames = plan.outgoing(frames, core.k, self.clock.now())
-        for bus, msg in frames:
+        for bus, msg in core.take():
             buses[bus].send(msg)
-        for events in (core.events, plan.events if plan is not None else []):
-            for name, fields in events:
-                self.status.event(name, **fields)
-            events.clear()
+        for name, fields in core.events:
+            self.status.event(name, **fields)
+        core.events.clear()
         self.cycle = max(core.k, 0)
 
     def shutdown(self) -> None:

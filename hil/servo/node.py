@@ -9,7 +9,6 @@ core's.
 from __future__ import annotations
 
 from hil.runtime.lifecycle import Node, drain, is_fresh
-from hil.runtime.faults import FaultPlan
 from hil.runtime.spec import BenchSpec
 from hil.servo.core import ServoCore, Stage
 
@@ -21,18 +20,16 @@ class ServoNode(Node):
         self.name = f"servo{joint}"
         super().__init__(**kw)
         self.spec = spec
-        self.core = ServoCore(spec, joint)
-        self.plan = FaultPlan(spec, self.name)
-        self.plan.gate_inbox(self.core, self.clock.now)
+        self.core = self.with_faults(ServoCore(spec, joint), spec)
 
     def configure(self) -> None:
         subs = self.core.subscriptions
         self.bus = {name: self.spec.open(name, ids) for name, ids in subs.items()}
         self._buses += list(self.bus.values())
-        self.send_now(self.core, self.bus, self.plan)  # JointState out before the torque is encoded
+        self.send_now(self.core, self.bus)  # JointState out before the torque is encoded
 
     def _flush(self) -> None:
-        self.flush(self.core, self.bus, self.plan)
+        self.flush(self.core, self.bus)
 
     def _poll(self) -> None:
         self.core.poll(self.clock.now())
