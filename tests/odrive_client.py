@@ -96,7 +96,10 @@ def session(bus: can.BusABC, db, node: int = 0, scale: float = 1.0, hold: float 
     c.send("Clear_Errors", Identify=0)
     c.send("Set_Controller_Mode", Control_Mode=TORQUE_CONTROL, Input_Mode=PASSTHROUGH)
     c.send("Set_Axis_State", Axis_Requested_State=CLOSED_LOOP)
-    hb = c.wait("Heartbeat", lambda s: s["Axis_State"] == CLOSED_LOOP, 1.0, what="in CLOSED_LOOP_CONTROL")
+    # the watchdog is fed from the request on, not from the heartbeat that says the axis is
+    # armed: that round trip is the drive's latency and the client's (seconds under TCG)
+    zero = lambda: c.send("Set_Input_Torque", Input_Torque=0.0)  # noqa: E731
+    hb = c.wait("Heartbeat", lambda s: s["Axis_State"] == CLOSED_LOOP, 1.0, zero, what="in CLOSED_LOOP_CONTROL")
     seen["armed"] = hb
     torque = lambda: c.send("Set_Input_Torque", Input_Torque=0.1)  # noqa: E731
     c.pump(0.3 * hold, torque)

@@ -44,7 +44,7 @@ class EmulatorNode(Node):
         if SIM_BUS in self.spec.buses:  # its sim-only frames: sent, never received
             self.bus[SIM_BUS] = self.spec.open_tx(SIM_BUS)
         self._buses += list(self.bus.values())
-        self.drives = BusGroup({name: b for name, b in self.bus.items() if name in self.spec.drive_buses})  # its axes' buses
+        self.drives = BusGroup({n: b for n, b in self.bus.items() if n in self.spec.drive_buses})  # its axes'
         self.send_now(self.core, self.bus)  # each axis's estimate out as it is made
 
     def _flush(self) -> None:

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.logfile.names import DBC_PREFIX
+
 # One raw frame as the recorder writes it and the reader gives it back, a plain tuple (the
 # recorder's hot path): (receive time ns, arbitration id, extended, FD, BRS, payload bytes)
 RawFrame = tuple[int, int, bool, bool, bool, bytes]
@@ -72,9 +74,9 @@ def channels_text(channels: list[str]) -> str:
     rest = []
     for c in channels:
         parts = c.split("/")
-        if c.startswith("/dbc/") and len(parts) > 3:
+        if c.startswith(DBC_PREFIX) and len(parts) > 3:
             dbc[parts[2]] = dbc.get(parts[2], 0) + 1
         else:
             rest.append(c)
-    rest += [f"/dbc/{bus}/* ({n} messages)" for bus, n in dbc.items()]
+    rest += [f"{DBC_PREFIX}{bus}/* ({n} messages)" for bus, n in dbc.items()]
     return ", ".join(rest) or "channels unknown"

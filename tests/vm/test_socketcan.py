@@ -60,7 +60,9 @@ servo: {bringup_timeout_s: 60.0}
 # encoder PLL is slowed to stay stable at 2 substeps, the heartbeat is
 # ODrive's default 100 ms, and the watchdog is 0.5 s, not 0.1 s (a 100 ms stall of the client
 # under TCG would trip it). On the host the client's checks pass with these settings as they do
-# with the scenario's (tests/test_odrive_client.py).
+# with the scenario's (tests/test_odrive_client.py). Most of that cost was the braked joints'
+# reduced dynamics (two of the three axes stay unarmed), since made 5x cheaper, and an emulator
+# still slower than real time now moves its schedule (`slipped`) instead of falling behind.
 ODRIVE_VM_OVERRIDES = {"period_s": 0.02,
                        "emulator": {"pll_bandwidth": 50.0, "substeps": 2, "heartbeat_period_s": 0.1,
                                     "drive": {"watchdog_timeout_s": 0.5}}}
