@@ -130,8 +130,6 @@ class Faulted:
     passes the bus-off gate, what it sends (taken, or sent at once) passes `outgoing`, and
     the plan's events join the core's. Everything else is the core's own."""
 
-    _OWN = frozenset(("core", "plan", "_now"))
-
     def __init__(self, core, plan: FaultPlan, now: Callable[[], float]):
         object.__setattr__(self, "core", core)
         object.__setattr__(self, "plan", plan)

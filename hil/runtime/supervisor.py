@@ -261,7 +261,8 @@ class Supervisor:
 
         def waiting(p: Proc) -> bool:
             now = time.monotonic()
-            return p.popen.poll() is None and (now < deadline or (working is not None and now - p.last_beat < working))
+            reporting = working is not None and now - p.last_beat < working
+            return p.popen.poll() is None and (now < deadline or reporting)
 
         while any(waiting(p) for p in procs):
             self._pump(0.02)
