@@ -24,6 +24,13 @@ def netns_prefix() -> tuple[str, ...]:
     return ("unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" "$@"') if r.returncode == 0 else ()
 
 
+# bash: `wait_ready LOG PID`, until the node started in the background with its status lines
+# in LOG has said it is ready (its buses open and filtered), 60 s at most, or has ended
+WAIT_READY_SH = (  # prepend it to a script, after its format()
+    "wait_ready() { for _ in $(seq 600); do grep -q '\"event\": \"ready\"' \"$1\" && return 0; "
+    "kill -0 \"$2\" 2>/dev/null || return 1; sleep 0.1; done; return 1; }")
+
+
 def hil_argv(*args: str) -> list[str]:
     return [*netns_prefix(), sys.executable, "-m", "hil.cli", *args]
 

@@ -12,7 +12,7 @@ import pytest
 
 from hil import config
 from hil.analysis import load as load_log
-from tests.conftest import netns_prefix
+from tests.conftest import WAIT_READY_SH, netns_prefix
 
 pytestmark = [pytest.mark.multiprocess,
               pytest.mark.skipif(not netns_prefix(), reason="needs unshare -n: the drives and the bench "
@@ -24,7 +24,7 @@ SCRIPT = textwrap.dedent("""
     $py -m hil.cli node emulator paper-fig15 --bus udp --duration 20 --free-run > {out}/emu.out 2>&1 &
     EMU=$!
     trap 'kill $EMU 2>/dev/null; wait $EMU 2>/dev/null' EXIT
-    sleep 1.5
+    wait_ready {out}/emu.out $EMU
     $py -m hil.cli up paper-fig15 --bus udp --no-emulator --enable-torque --duration 1 --out {out}/armed \
         > {out}/armed.out 2> {out}/armed.err; echo "armed=$?" >> {out}/rc
     $py -m hil.cli up paper-fig15 --bus udp --no-emulator --duration 0.5 --out {out}/dry \
@@ -36,7 +36,7 @@ SCRIPT = textwrap.dedent("""
     $py -m hil.cli node emulator paper-fig15 --bus udp --bus drive1=udp::43199 --duration 20 --free-run \
         > {out}/emu2.out 2>&1 &
     EMU=$!
-    sleep 1.5
+    wait_ready {out}/emu2.out $EMU
     $py -m hil.cli up paper-fig15 --bus udp --no-emulator --enable-torque --duration 0.5 --out {out}/one_bus \
         > {out}/one_bus.out 2> {out}/one_bus.err; echo "one_bus=$?" >> {out}/rc
 """)
@@ -45,7 +45,7 @@ SCRIPT = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("noemu")
-    script = SCRIPT.format(py=sys.executable, out=out)
+    script = WAIT_READY_SH + "\n" + SCRIPT.format(py=sys.executable, out=out)
     r = subprocess.run([*netns_prefix(), "bash", "-c", script], capture_output=True, text=True, timeout=240,
                        start_new_session=True)
     rc = dict(line.split("=") for line in (out / "rc").read_text().split())

@@ -15,7 +15,7 @@ import pytest
 
 from hil import config
 from hil.runtime.spec import BenchSpec
-from tests.conftest import netns_prefix
+from tests.conftest import WAIT_READY_SH, netns_prefix
 from tests.odrive_client import check
 
 pytestmark = [pytest.mark.multiprocess,
@@ -33,7 +33,7 @@ SCRIPT = textwrap.dedent("""
     {py} -m hil.cli node emulator {out}/odrive.yaml --bus drive=udp:{group}:{port} --free-run > {out}/emu.out 2>&1 &
     EMU=$!
     trap 'kill $EMU 2>/dev/null; wait $EMU 2>/dev/null' EXIT
-    sleep 2
+    wait_ready {out}/emu.out $EMU
     {py} {client} hil_udp {group} {port} > {out}/client.json 2> {out}/client.err; echo "client=$?" > {out}/rc
     kill -INT $EMU; wait $EMU; echo "emu=$?" >> {out}/rc
     timeout 20 {py} -m hil.cli node emulator paper-fig15 --bus udp --free-run --duration 1 > {out}/emu2.out 2>&1
@@ -45,7 +45,7 @@ SCRIPT = textwrap.dedent("""
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("odrive")
     (out / "odrive.yaml").write_text(SCENARIO)
-    script = SCRIPT.format(py=sys.executable, out=out, client=CLIENT, group=DRIVE.channel, port=DRIVE.port)
+    script = WAIT_READY_SH + "\n" + SCRIPT.format(py=sys.executable, out=out, client=CLIENT, group=DRIVE.channel, port=DRIVE.port)
     subprocess.run([*netns_prefix(), "bash", "-c", script], capture_output=True, text=True, timeout=120,
                    start_new_session=True)
     rc = dict(line.split("=") for line in (out / "rc").read_text().split())
