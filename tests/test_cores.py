@@ -10,6 +10,7 @@ from hil import config
 from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
 from hil.errors import NodeFault
+from hil.logfile import events as ev
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
 from hil.runtime.spec import BenchSpec
 from hil.servo.core import ServoCore, Stage
@@ -53,7 +54,7 @@ def running_servo(sp: BenchSpec, j: int = 0) -> tuple[ServoCore, float]:
     assert names == [f"Axis{node}_{c}" for c in ("Clear_Errors", "Set_Controller_Mode", "Set_Input_Torque",
                                                  "Set_Axis_State")]
     feed(s, "drive", dc.heartbeat(node, 0, AxisState.CLOSED_LOOP_CONTROL), 0.003)
-    assert s.stage is Stage.RUN and ("axis_running", {"axis": node}) in s.events
+    assert s.stage is Stage.RUN and ev.AxisRunning(axis=node) in s.events
     return s, 0.003
 
 
@@ -286,7 +287,7 @@ def test_emulator_skip_integrates_missed_periods_and_says_which():
     emu = EmulatorCore(sp)
     emu.k = 5
     emu.skip(9)
-    assert emu.k == 9 and emu.skipped == 4 and emu.events == [("skipped", {"cycle": 5, "count": 4})]
+    assert emu.k == 9 and emu.skipped == 4 and emu.events == [ev.Skipped(cycle=5, count=4)]
     assert emu.take() == []  # no stale sample is sent
 
 
@@ -304,8 +305,7 @@ def test_emulator_withholds_a_dropped_out_encoder_and_leaves_its_loss_to_the_ser
     dropped = sp.cfg.joints[f.joint].node_id
     assert emu.k == 1 and f"Axis{dropped}_Get_Encoder_Estimates" not in names
     assert names.count("Axis0_Get_Encoder_Estimates") == 1
-    assert ("fault_injected", {"kind": "encoder_dropout", "target": f"servo{f.joint}", "axis": dropped,
-                               "cycle": 1}) in emu.events
+    assert ev.FaultInjected("encoder_dropout", f"servo{f.joint}", cycle=1, axis=dropped) in emu.events
     # the cycle goes on without the elbow's torque; the elbow's servo, without samples, times
     # out (at half the lockstep timeout) before the controller would on its JointState
     assert emu.pending == {j.node_id for j in sp.cfg.joints} - {dropped}
@@ -346,4 +346,4 @@ def test_controller_lockstep_takes_up_the_cycle_every_joint_reports_after_missin
     feed(c, "control", joint_state(sp, 2, 3), 4e-3)
     acc = [(n, s["Counter"]) for n, s in decoded(sp.control, c.take()) if n.startswith("AccRef")]
     assert c.k == 3 and c.missed == 2 and acc == [(f"AccRef_J{j}", 3) for j in range(3)]
-    assert ("resynced", {"cycle": 3, "missed": 2}) in c.events
+    assert ev.Resynced(cycle=3, missed=2) in c.events

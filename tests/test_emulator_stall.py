@@ -28,6 +28,7 @@ from firmware_sim.odrive import AxisError, AxisState, ControlMode
 from hil import config
 from hil.emulator.core import EmulatorCore
 from hil.errors import NodeFault
+from hil.logfile import events as ev
 from hil.runtime.spec import BenchSpec
 from tests.conftest import netns_prefix
 from tests.odrive_client import (
@@ -129,7 +130,7 @@ def test_feeds_that_stop_trip_the_watchdog_after_its_timeout_and_not_before():
     run(emu, frames, 0.2 + timeout + 2 * T)  # the period the watchdog expires in steps by then
     assert not emu.axes[0].armed and emu.axes[0].error == AxisError.WATCHDOG_TIMER_EXPIRED
     assert watchdog_trips(sp, emu)  # said at once
-    assert [e for e in emu.events if e[0] == "axis_state"][-1][1]["error"] == AxisError.WATCHDOG_TIMER_EXPIRED
+    assert [e for e in emu.events if isinstance(e, ev.AxisStateChanged)][-1].error == AxisError.WATCHDOG_TIMER_EXPIRED
 
 
 def test_a_feed_that_came_after_the_expiry_finds_the_axis_disarmed_however_late_it_is_read():
@@ -193,7 +194,7 @@ def test_a_runner_slower_than_real_time_moves_the_schedule_instead_of_chasing_it
     between_cycles(t0 + 194.5 * T)  # then slower than real time: 4, 5
     between_cycles(t0 + 199.5 * T)
     assert (emu.k, emu.skipped, emu.slipped) == (194, 194, 5) and emu.t0 == pytest.approx(t0 + 5 * T)
-    assert emu.events[-1] == ("slipped", {"cycle": 194, "count": 5, "shift_s": pytest.approx(5 * T)})
+    assert emu.events[-1] == ev.Slipped(cycle=194, count=5, shift_s=pytest.approx(5 * T))
     assert emu.next_wakeup() == pytest.approx(t0 + 199 * T)  # sample 194, on the moved schedule
     assert emu.status()["misses"] == 199
 

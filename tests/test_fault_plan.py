@@ -9,6 +9,7 @@ from firmware_sim.odrive import AxisState, ControlMode
 from hil import config
 from hil.emulator.core import EmulatorCore
 from hil.errors import ConfigError, DecodeError
+from hil.logfile import events as ev
 from hil.runtime.faults import BABBLE_ID, FaultPlan, Faulted, faulted
 from hil.runtime.spec import BenchSpec
 from tests.conftest import one_drive_bus
@@ -76,8 +77,8 @@ def test_a_core_off_the_bus_hears_nothing_and_sends_nothing_then_rejoins():
     emu.on_frame("drive", sp.drive.set_axis_state(node, AxisState.CLOSED_LOOP_CONTROL))
     assert emu.plan.lost_off_bus == 1 and emu.axes[0].state != AxisState.CLOSED_LOOP_CONTROL  # never heard
     emu.emit("drive", sp.drive.set_input_torque(node, 0.0))  # stands in for a frame the core makes
-    assert emu.take() == [] and ("fault_injected", {"kind": "bus_off", "target": "emulator", "cycle": 0,
-                                                    "duration_s": 0.01}) in emu.events
+    assert emu.take() == [] and ev.FaultInjected("bus_off", "emulator", cycle=0,
+                                                                  duration_s=0.01) in emu.events
     sent = []
     emu.send_now = lambda bus, msg: sent.append(msg)
     emu.emit("drive", sp.drive.set_input_torque(node, 0.0))
@@ -169,11 +170,11 @@ def test_bus_off_loses_both_ways_for_its_duration_on_the_nodes_clock_then_rejoin
     core.on_frame("control", acc_refs(sp, 1)[0][1])
     assert plan.outgoing(acc_refs(sp, 1), cycle=10, now=1.4) == []  # still off: lost both ways
     assert len(heard) == 1 and plan.lost_off_bus == 4
-    assert plan.events[0][0] == "fault_injected" and plan.events[0][1]["target"] == "controller"
+    assert isinstance(plan.events[0], ev.FaultInjected) and plan.events[0].target == "controller"
     now[0] = 1.5
     core.on_frame("control", acc_refs(sp, 1)[0][1])  # back on the bus
     assert len(heard) == 2 and len(plan.outgoing(acc_refs(sp, 1), cycle=10, now=1.5)) == 1
-    assert plan.events[-1] == ("bus_rejoined", {"node": "controller", "cycle": 10, "lost": 4})
+    assert plan.events[-1] == ev.BusRejoined(node="controller", cycle=10, lost=4)
 
 
 def test_a_fault_naming_a_node_the_bench_has_not_is_refused():

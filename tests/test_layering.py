@@ -16,7 +16,7 @@ from hil.protocol import counters
 ROOT = Path(__file__).resolve().parents[1]
 SANS_IO = ["hil/servo/core.py", "hil/controller/core.py", "hil/emulator/core.py", *sorted(
     str(p.relative_to(ROOT)) for p in (ROOT / "firmware_sim").glob("*.py")), "hil/protocol/counters.py",
-    "hil/protocol/codec.py", "hil/protocol/cansimple.py"]
+    "hil/protocol/codec.py", "hil/protocol/cansimple.py", "hil/logfile/events.py"]
 IO_MODULES = {"socket", "time", "os", "subprocess", "threading", "select", "selectors", "signal",
               "multiprocessing", "asyncio", "shutil", "tempfile"}
 
@@ -66,3 +66,13 @@ def test_every_core_keeps_the_core_contract():
     for core in (ServoCore(sp, 0), ControllerCore(sp), EmulatorCore(sp)):
         assert isinstance(core, Core), type(core).__name__
         assert set(core.subscriptions) <= set(sp.buses) and all(core.subscriptions.values())
+
+
+def test_each_kind_of_event_has_its_own_name_and_its_record_is_its_fields():
+    from hil.logfile import events as ev
+
+    kinds = [v for v in vars(ev).values() if isinstance(v, type) and issubclass(v, ev.Event) and v is not ev.Event]
+    assert len({k.name for k in kinds}) == len(kinds) >= 13
+    assert ev.FaultInjected("kill", "servo1", 5).fields() == {"kind": "kill", "target": "servo1", "cycle": 5}
+    assert ev.FaultInjected("bus_off", "controller", 5, duration_s=0.1).fields()["duration_s"] == 0.1
+    assert list(ev.Done(9, 1, 2, 3, 0).fields()) == ["cycle", "late", "skipped", "slipped", "malformed"]

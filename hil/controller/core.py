@@ -24,6 +24,7 @@ from hil import config as config_mod
 from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.errors import DecodeError, NodeFault
 from hil.kinematics import Kinematics, load_model
+from hil.logfile.events import Event, Resynced, Singularity, SingularityCleared
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
 from hil.protocol.counters import STATUS_PERIOD_S, ahead, behind, counter, status_due
 from hil.runtime.outbox import Outbox
@@ -64,7 +65,7 @@ class ControllerCore(Outbox):
         self.singular = False
         self.hb_counter = 0
         Outbox.__init__(self)
-        self.events: list[tuple[str, dict]] = []
+        self.events: list[Event] = []
 
     @property
     def done(self) -> bool:
@@ -121,7 +122,7 @@ class ControllerCore(Outbox):
             if k > self.k and all(kj == k for kj in self.kj):  # every joint reported cycle k
                 if k > self.k + 1:  # cycles this controller never heard (off the bus, frames lost)
                     self.missed += k - self.k - 1
-                    self.events.append(("resynced", {"cycle": k, "missed": k - self.k - 1}))
+                    self.events.append(Resynced(k, k - self.k - 1))
                 self._step(k, now)
             elif now >= self.t_wait + self.cfg.runtime.lockstep_timeout_s:
                 want = self.k + 1
@@ -160,8 +161,7 @@ class ControllerCore(Outbox):
                 "ZdCmd": xd[2], "Damping": out.damping, "Singular": int(out.singular)}, c))
         if out.singular != self.singular:
             self.singular = out.singular
-            self.events.append(("singularity" if out.singular else "singularity_cleared",
-                                {"cycle": k, "damping": round(out.damping, 5)}))
+            self.events.append((Singularity if out.singular else SingularityCleared)(k, round(out.damping, 5)))
         if status_due(k):
             self._heartbeat(k)
 

@@ -38,6 +38,7 @@ from hil.emulator.axis import Axis, AxisConfig
 from hil.emulator.plant import Plant, Sample
 from hil.errors import DecodeError, NodeFault
 from hil.kinematics import load_model
+from hil.logfile.events import AxisStateChanged, Done, Event, FaultInjected, Skipped, Slipped, StreamingUnarmed
 from hil.protocol.cansimple import command_of
 from hil.protocol.codec import CAN_CLASSIC_MAX, NODE_RECORDER
 from hil.protocol.counters import counter
@@ -112,7 +113,7 @@ class EmulatorCore(Outbox):
                                     if f.kind == "drive_error"), key=lambda e: e[1])
         self._held: dict[int, tuple[float, float]] = {}
         Outbox.__init__(self)
-        self.events: list[tuple[str, dict]] = []
+        self.events: list[Event] = []
 
     def _fault(self, reason: str) -> NodeFault:
         return NodeFault(self.name, self.k, reason)
@@ -165,7 +166,7 @@ class EmulatorCore(Outbox):
 
     def _axis_changed(self, axis: Axis) -> None:
         self._heartbeat(axis)
-        self.events.append(("axis_state", {"axis": axis.node_id, "state": int(axis.state), "error": axis.error}))
+        self.events.append(AxisStateChanged(axis.node_id, int(axis.state), axis.error))
 
     def _heartbeat(self, axis: Axis) -> None:
         self.emit(self.bus_of[axis.node_id], self.dc.heartbeat(axis.node_id, axis.error, axis.state))
@@ -185,8 +186,7 @@ class EmulatorCore(Outbox):
         for j, axis in enumerate(self.axes):
             if axis.node_id in withheld:
                 if any(joint == j and start == k for joint, start, _ in self.dropout):
-                    self.events.append(("fault_injected", {"kind": "encoder_dropout", "target": f"servo{j}",
-                                                           "axis": axis.node_id, "cycle": k}))
+                    self.events.append(FaultInjected("encoder_dropout", f"servo{j}", k, axis=axis.node_id))
                 continue
             pos, vel = float(s.pos_rev[j]), float(s.vel_rev_s[j])
             if self.stuck:
@@ -268,7 +268,7 @@ class EmulatorCore(Outbox):
         count = min(due, self.n) - self.k
         if count <= 0:
             return
-        self.events.append(("skipped", {"cycle": self.k, "count": count}))
+        self.events.append(Skipped(self.k, count))
         for _ in range(count):
             self._integrate()
         self.skipped += count
@@ -277,9 +277,7 @@ class EmulatorCore(Outbox):
     def finish(self) -> None:
         self.send_truth()
         self.finished = True
-        self.events.append(("done", {"cycle": self.k, "late": self.late, "skipped": self.skipped,
-                                     "slipped": self.slipped,
-                                     "malformed": self.malformed()}))
+        self.events.append(Done(self.k, self.late, self.skipped, self.slipped, self.malformed()))
         self._apply_latched()
 
     # ------------------------------------------------------------- scheduling
@@ -306,7 +304,7 @@ class EmulatorCore(Outbox):
             return True
         off = [a.node_id for a in self.axes if not a.torque_enabled]
         if self.free_run and not self.lockstep:  # a drive streams from power-on
-            self.events.append(("streaming_unarmed", {"axes": off}))
+            self.events.append(StreamingUnarmed(off))
             return True
         if now >= self._bringup_deadline():
             raise self._fault(f"axes {off} were never put into closed-loop torque control")
@@ -381,7 +379,7 @@ class EmulatorCore(Outbox):
         (t0 += count T) and the plant does not run them. The robot's time falls behind the
         wall clock, as a simulator's real-time factor drops below 1; the log says by how much
         and where (a `slipped` event), and the periods count as misses."""
-        self.events.append(("slipped", {"cycle": self.k, "count": count, "shift_s": count * self.cfg.period_s}))
+        self.events.append(Slipped(self.k, count, count * self.cfg.period_s))
         self.t0 += count * self.cfg.period_s
         self.slipped += count
 

@@ -9,8 +9,9 @@ from typing import Callable, Protocol, runtime_checkable
 
 import can
 
+from hil.logfile.events import Event  # what a core reports: one class a kind of event
+
 Frame = tuple[str, can.Message]  # (bus name, frame), as a core sends it
-Event = tuple[str, dict]  # (event name, its fields), as a core reports it
 
 
 @runtime_checkable

@@ -29,6 +29,7 @@ from typing import Callable
 
 import can
 
+from hil.logfile.events import BusRejoined, Event, FaultInjected
 from hil.runtime.spec import BenchSpec
 
 
@@ -63,7 +64,7 @@ class FaultPlan:
         self.off = sorted((f.start_cycle(T), f.duration_s) for f in cfg.faults if f.kind == "bus_off" and f.node == node)
         self._off_until: float | None = None
         self.lost_off_bus = 0  # frames it could not send, or never heard, while off the bus
-        self.events: list[tuple[str, dict]] = []
+        self.events: list[Event] = []
         self.active = bool(self.hits or self.babble or self.off)
 
     def off_bus(self, cycle: int, now: float) -> bool:
@@ -73,12 +74,11 @@ class FaultPlan:
                 return False
             _, duration = self.off.pop(0)
             self._off_until = now + duration
-            self.events.append(("fault_injected", {"kind": "bus_off", "target": self.node, "cycle": cycle,
-                                                   "duration_s": duration}))
+            self.events.append(FaultInjected("bus_off", self.node, cycle, duration_s=duration))
         if now < self._off_until:
             return True
         self._off_until = None
-        self.events.append(("bus_rejoined", {"node": self.node, "cycle": cycle, "lost": self.lost_off_bus}))
+        self.events.append(BusRejoined(self.node, cycle, self.lost_off_bus))
         return self.off_bus(cycle, now)
 
     def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int,

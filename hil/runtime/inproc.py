@@ -102,8 +102,8 @@ class InprocEngine:
         elif out:
             self.queue.extend(out)
         if core.events:
-            for name, fields in core.events:
-                self._event(core.name, name, fields)
+            for ev in core.events:
+                self._event(core.name, ev.name, ev.fields())
             core.events.clear()
 
     def _poll(self, core) -> None:

@@ -241,8 +241,8 @@ class Node:
             os.kill(os.getpid(), signal.SIGKILL)
         for bus, msg in core.take():
             buses[bus].send(msg)
-        for name, fields in core.events:
-            self.status.event(name, **fields)
+        for ev in core.events:
+            self.status.event(ev.name, **ev.fields())
         core.events.clear()
         self.cycle = max(core.k, 0)
 

@@ -35,6 +35,7 @@ from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from
                                 servo_skip, servo_step)
 from hil.config import TORQUE_LAWS
 from hil.errors import DecodeError, NodeFault
+from hil.logfile.events import AxisRunning, ControlledStop, Event, TorqueDisabled
 from hil.protocol.cansimple import command_frame
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState, servo_node
 from hil.protocol.counters import behind, counter, status_due
@@ -106,7 +107,7 @@ class ServoCore(Outbox):
         self.stale = self.late = self.corrupt = self.out_of_order = 0
         self.status_counter = 0
         Outbox.__init__(self)
-        self.events: list[tuple[str, dict]] = []
+        self.events: list[Event] = []
         self._shut = False
 
     # ------------------------------------------------------------------ outputs
@@ -177,8 +178,7 @@ class ServoCore(Outbox):
             self.stage = Stage.DONE
         elif self.stop_at is None:
             self.stop_at = now + self.stop_hold_s
-            self.events.append(("controlled_stop", {"axis": self.node, "cycle": self.k,
-                                                    "hold_s": self.stop_hold_s}))
+            self.events.append(ControlledStop(self.node, self.k, self.stop_hold_s))
 
     def next_wakeup(self) -> float | None:
         if self.stage is Stage.DONE:
@@ -212,8 +212,7 @@ class ServoCore(Outbox):
 
     def _bringup(self, now: float) -> None:
         if not self.spec.torque_enabled:
-            self.events.append(("torque_disabled", {"axis": self.node, "message":
-                                                    "dry run: the axis stays idle and no torque is sent"}))
+            self.events.append(TorqueDisabled(self.node, "dry run: the axis stays idle and no torque is sent"))
             self._enter_run(now)
             return
         fresh, self.hb_fresh = (self.hb if self.hb_fresh else None), False
@@ -224,7 +223,7 @@ class ServoCore(Outbox):
         if self.bringup.phase is Phase.WAIT_HEARTBEAT and now >= self.t_wait + 10 * self.bringup_timeout:
             raise self._fault(f"no heartbeat from drive node {self.node}")
         if self.bringup.phase is Phase.RUNNING:
-            self.events.append(("axis_running", {"axis": self.node}))
+            self.events.append(AxisRunning(self.node))
             self._enter_run(now)
 
     def _enter_run(self, now: float) -> None:

@@ -1,0 +1,143 @@
+"""The events a node core reports, as types (h11's way): each kind of event is a small
+frozen class with its fields, and its `name` is the `event` of its `/hil/events` record.
+
+A core appends instances to its `events` list; its runner reports each one as
+`(ev.name, ev.fields())` (the processes engine on the node's status stream, the in-process
+engine to its recorder), so the log's records are these fields and nothing else. The log
+reader gives events back as dicts (`Log.events`): a log is read without this module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import ClassVar
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    name: ClassVar[str]
+
+    def fields(self) -> dict:
+        """The record's fields, in declaration order; an optional field left None is left out."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if v is not None or f.default is not None:
+                out[f.name] = v
+        return out
+
+
+# -- servo
+@dataclass(frozen=True, slots=True)
+class AxisRunning(Event):
+    """The servo's axis is in closed-loop torque control: the cycles start."""
+    name: ClassVar[str] = "axis_running"
+    axis: int
+
+
+@dataclass(frozen=True, slots=True)
+class TorqueDisabled(Event):
+    """A dry run (no `--enable-torque`): the axis stays idle."""
+    name: ClassVar[str] = "torque_disabled"
+    axis: int
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class ControlledStop(Event):
+    """Stop category 1 begun: the axis holds on its own DOB loop for `hold_s`, then goes IDLE."""
+    name: ClassVar[str] = "controlled_stop"
+    axis: int
+    cycle: int
+    hold_s: float
+
+
+# -- controller
+@dataclass(frozen=True, slots=True)
+class Resynced(Event):
+    """Realtime: the controller went on at a newer cycle, `missed` cycles never completed."""
+    name: ClassVar[str] = "resynced"
+    cycle: int
+    missed: int
+
+
+@dataclass(frozen=True, slots=True)
+class Singularity(Event):
+    """The task-space law entered a singular region (damped least squares at `damping`)."""
+    name: ClassVar[str] = "singularity"
+    cycle: int
+    damping: float
+
+
+@dataclass(frozen=True, slots=True)
+class SingularityCleared(Event):
+    name: ClassVar[str] = "singularity_cleared"
+    cycle: int
+    damping: float
+
+
+# -- emulator
+@dataclass(frozen=True, slots=True)
+class AxisStateChanged(Event):
+    """An emulated ODrive axis changed state (CANSimple AxisState and AxisError)."""
+    name: ClassVar[str] = "axis_state"
+    axis: int
+    state: int
+    error: int
+
+
+@dataclass(frozen=True, slots=True)
+class StreamingUnarmed(Event):
+    """Free-running emulator: samples go out although these axes are not armed."""
+    name: ClassVar[str] = "streaming_unarmed"
+    axes: list
+
+
+@dataclass(frozen=True, slots=True)
+class Skipped(Event):
+    """Realtime: a stall; `count` periods from `cycle` integrated with the held setpoints, unsampled."""
+    name: ClassVar[str] = "skipped"
+    cycle: int
+    count: int
+
+
+@dataclass(frozen=True, slots=True)
+class Slipped(Event):
+    """Realtime: slower than real time; the schedule moved by `shift_s`, `count` periods not run."""
+    name: ClassVar[str] = "slipped"
+    cycle: int
+    count: int
+    shift_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Done(Event):
+    """The emulator's last cycle, with its counts (late torques, skipped and slipped periods,
+    malformed frames)."""
+    name: ClassVar[str] = "done"
+    cycle: int
+    late: int
+    skipped: int
+    slipped: int
+    malformed: int
+
+
+# -- injected faults (hil.runtime.faults, and the emulator's encoder faults)
+@dataclass(frozen=True, slots=True)
+class FaultInjected(Event):
+    name: ClassVar[str] = "fault_injected"
+    kind: str
+    target: str
+    cycle: int
+    axis: int | None = None  # encoder faults: the axis
+    duration_s: float | None = None  # bus_off: how long
+
+
+@dataclass(frozen=True, slots=True)
+class BusRejoined(Event):
+    """A node back on the bus after a bus_off, with the frames it lost both ways."""
+    name: ClassVar[str] = "bus_rejoined"
+    node: str
+    cycle: int
+    lost: int
