@@ -27,15 +27,15 @@ from collections import defaultdict, deque
 from pathlib import Path
 
 import can
-import numpy as np
-
 import netns
+import numpy as np
 from lockstep import bench_run  # the multi-process lockstep rate, as lockstep.py measures it
 
 from hil import config
+from hil.bench.inproc import InprocEngine
 from hil.recorder.core import RecorderCore
-from hil.runtime.inproc import InprocEngine
 from hil.runtime.spec import BenchSpec
+
 
 def spec_of(scenario: str, duration: float) -> BenchSpec:
     cfg, _ = config.load(scenario)

@@ -148,7 +148,7 @@ def up(
     """Start the whole bench, show live status, stop cleanly at the end or on Ctrl-C."""
     say = typer.echo if not quiet else (lambda *_a, **_k: None)  # what -q keeps quiet
     try:
-        from hil.runtime.bench import plan, run_bench
+        from hil.bench.run import plan, run_bench
 
         cfg = _load(scenario, duration, seed, law, no_dob)
         torque = enable_torque or not no_emulator
@@ -331,7 +331,7 @@ def node(
         cfg = _load(scenario, duration, seed, law, no_dob)
         spec = BenchSpec.build(cfg, _bus_specs(bus), lockstep=lockstep,
                                torque_enabled=not no_torque, data_id=_data_id(data_id))
-        from hil.runtime.roles import make_node
+        from hil.bench.roles import make_node
 
         n = make_node(role, spec, joint=joint,
                       out=out or Path("logs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap",

@@ -415,7 +415,7 @@ def prepare(sweep: Sweep, out: Path, engine: str = "inproc") -> Prepared:
 def run_one(cfg, path: Path, engine: str = "inproc", data_id: int | None = None,
             on_status: Callable[[dict], None] | None = None):
     """One lockstep run of `cfg` into `path`, as `hil up --engine inproc` runs it; its `RunResult`."""
-    from hil.runtime.bench import plan, run_bench
+    from hil.bench.run import plan, run_bench
 
     if engine != "inproc":
         raise HilError(f"engine {engine}: a sweep runs the in-process engine only (inproc)")

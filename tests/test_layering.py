@@ -76,3 +76,28 @@ def test_each_kind_of_event_has_its_own_name_and_its_record_is_its_fields():
     assert ev.FaultInjected("kill", "servo1", 5).fields() == {"kind": "kill", "target": "servo1", "cycle": 5}
     assert ev.FaultInjected("bus_off", "controller", 5, duration_s=0.1).fields()["duration_s"] == 0.1
     assert list(ev.Done(9, 1, 2, 3, 0).fields()) == ["cycle", "late", "skipped", "slipped", "malformed"]
+
+
+def _hil_imports(path: Path) -> set[str]:
+    """The hil packages a module imports, lazily too: `hil.servo`, `hil.bench`, ..."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        mods = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+            [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else []
+        out |= {".".join(m.split(".")[:2]) for m in mods if m.startswith("hil.")}
+    return out
+
+
+ROLES = {"hil.servo", "hil.controller", "hil.emulator", "hil.recorder"}
+
+
+@pytest.mark.parametrize("rel", sorted(str(p.relative_to(ROOT)) for p in (ROOT / "hil/runtime").glob("*.py")))
+def test_the_node_framework_imports_no_role_and_no_bench(rel):
+    bad = _hil_imports(ROOT / rel) & (ROLES | {"hil.bench"})
+    assert not bad, f"{rel} imports {sorted(bad)}: hil.runtime is what the roles are built on"
+
+
+@pytest.mark.parametrize("role", sorted(ROLES))
+def test_a_role_does_not_import_the_composition_of_a_bench(role):
+    for p in sorted((ROOT / role.replace(".", "/")).glob("*.py")):
+        assert "hil.bench" not in _hil_imports(p), f"{p.relative_to(ROOT)} imports hil.bench"

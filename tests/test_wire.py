@@ -1,4 +1,4 @@
-"""The wire model in virtual time (`hil.runtime.wire`): frame lengths counted by hand (Davis et al.
+"""The wire model in virtual time (`hil.bench.wire`): frame lengths counted by hand (Davis et al.
 2007 eq. (1)-(2)), arbitration and non-preemption worked out on paper, and periodic frame sets
 whose worst response times the response-time analysis (`hil.analysis.rta`, itself checked
 against Davis et al.'s published example in tests/test_rta.py) bounds, and reaches where the
@@ -15,7 +15,7 @@ import can
 import pytest
 
 from hil.analysis.rta import PeriodicFrame, analyse, transmission_time, worst_case_bits
-from hil.runtime.wire import Wire, WireSet
+from hil.bench.wire import Wire, WireSet
 
 US, MS = F(1, 10 ** 6), F(1, 1000)
 

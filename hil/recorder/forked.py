@@ -14,7 +14,9 @@ leaves a readable MCAP.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import signal
+import socket
 from pathlib import Path
 
 import can
@@ -24,6 +26,11 @@ from hil.recorder.core import RecorderCore
 from hil.runtime.spec import BenchSpec
 
 BATCH = 512  # frames and events a pipe message: pickling per batch is ~0.2 us a frame
+# how far the writer may lag, in bytes sent and not yet read: the kernel's default (208 KiB,
+# about 6 batches) blocked a 12-joint engine about 10 % of its time on the writer's bursts
+# (a chunk compressed at once), though the writer does less a frame; the kernel caps it at
+# net.core.wmem_max
+SEND_BUFFER = 4 << 20
 STOP_TIMEOUT_S = 60.0  # for the child to write what it was sent and finalize the file
 _EVENT = ""  # the bus name of an event item
 
@@ -72,6 +79,8 @@ class ForkedRecorder:
                                  name="hil-recorder", daemon=True)
         self._proc.start()
         child.close()
+        with socket.socket(fileno=os.dup(self._conn.fileno())) as sock:  # the pair's socket, as a socket
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
         self._items: list[tuple] = []
         self.stats: dict = {}
         self._finalized = False

@@ -9,11 +9,11 @@ from typing import TYPE_CHECKING
 
 import can
 
-from hil.transport import bus as busmod
-from hil.protocol import codec
 from hil.config import Config
 from hil.errors import BusError
 from hil.logfile.names import SIM_BUS
+from hil.protocol import codec
+from hil.transport import bus as busmod
 
 if TYPE_CHECKING:
     from hil.analysis.rta import PlanVerdict
@@ -30,7 +30,7 @@ class BenchSpec:
     rt: bool = False
     data_id: int | None = None  # the run's E2E data ID (`hil up` picks one); None: the pre-data-ID CRC
     sim: bool = True  # the emulator runs: its sim channel is a bus of the run
-    bus_verdict: PlanVerdict | None = None  # the worst-case bus timing, once planned (`hil.runtime.bench.plan`)
+    bus_verdict: PlanVerdict | None = None  # the worst-case bus timing, once planned (`hil.bench.run.plan`)
 
     @classmethod
     def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> "BenchSpec":

@@ -166,7 +166,7 @@ def side_jobs(res):
 # raised for TCG: 60 s for a node to start (a node needs 20-60 s to import its stack here,
 # more on a loaded host), and 0.8 s from SIGTERM to SIGKILL (the recorder, which runs at
 # SCHED_IDLE, is still catching up when the bench stops and was killed before finalizing).
-UP = [sys.executable, "-c", "import sys, hil.runtime.supervisor as s\n"
+UP = [sys.executable, "-c", "import sys, hil.bench.supervisor as s\n"
       "f = s.Supervisor._wait_ready\n"
       "if f.__defaults__ == (60.0,): f.__defaults__ = (900.0,)\n"
       "s.STOP_GRACE_S = max(s.STOP_GRACE_S, 120.0)\n"

@@ -1,6 +1,6 @@
 """`hil up`: start the bench's processes, supervise them, stop them in order.
 
-Start: every node is forked at once (`hil.runtime.spawn`), each importing only its role's
+Start: every node is forked at once (`hil.bench.spawn`), each importing only its role's
 modules; each reports `ready` once subscribed to its buses. The recorder records from then
 on; the others wait for a "go" on stdin, which they get, in the order emulator, servos,
 controller, once every node is ready: nothing is sent before everyone listens. Stop order is
@@ -21,13 +21,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from hil.bench.spawn import NodeProcess, fork_node
+from hil.bench.stops import StopCategory
 from hil.errors import HilError
 from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
 from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, BusGroup
-from hil.runtime.spawn import NodeProcess, fork_node
 from hil.runtime.spec import BenchSpec
-from hil.runtime.stops import StopCategory
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
 RECORDER_GRACE_S = 5.0  # the recorder drains and finalizes: this long, and longer while it still reports

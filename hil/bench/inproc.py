@@ -21,7 +21,7 @@ timeout and a fault, never a hang.
 The wire model (`wire=True`, `hil up --engine inproc --wire`): the cores run their realtime
 logic (the spec is not lockstep: the emulator samples at t0 + k T and steps the plant at its
 cutoff with what came, the controller gathers for T/2, each servo acts on its freshest sample),
-on virtual time, deterministic. Each real bus is a `Wire` (`hil.runtime.wire`): a frame a core
+on virtual time, deterministic. Each real bus is a `Wire` (`hil.bench.wire`): a frame a core
 sends is queued on its bus at the virtual time the core acted, serialized at the bus's bit rate,
 arbitrated by ID, and delivered at its end of frame; the cores themselves take no time. So the
 log shows the latencies, stale inputs and deadline misses the wires alone would cause, and an
@@ -37,6 +37,9 @@ from collections import deque
 from pathlib import Path
 from typing import Callable
 
+from hil.bench.stops import StopCategory
+from hil.bench.supervisor import RunResult
+from hil.bench.wire import WireSet
 from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
 from hil.errors import HilError, NodeFault
@@ -44,9 +47,6 @@ from hil.logfile.names import LOCKSTEP, REALTIME, WIRE_MODEL
 from hil.recorder.forked import ForkedRecorder
 from hil.runtime.faults import faulted, stopping_nodes
 from hil.runtime.spec import SIM_BUS, BenchSpec
-from hil.runtime.stops import StopCategory
-from hil.runtime.supervisor import RunResult
-from hil.runtime.wire import WireSet
 from hil.servo.core import ServoCore
 
 HOP_S = 1e-6  # virtual time a delivered frame takes

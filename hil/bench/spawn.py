@@ -22,7 +22,6 @@ from pathlib import Path
 from hil.errors import HilError
 from hil.runtime.spec import BenchSpec
 
-
 UNKNOWN_EXIT = 255  # the exit code of a node reaped by someone else
 
 
@@ -90,7 +89,7 @@ def fork_node(name: str, role: str, spec: BenchSpec, env: dict[str, str], *, joi
 
 
 def _run(role: str, spec: BenchSpec, joint: int | None, out: Path | None) -> int:
-    from hil.runtime.roles import make_node
+    from hil.bench.roles import make_node
 
     t_started = time.monotonic()
     # fresh stdio objects on the new descriptors (the inherited ones may hold the parent's buffers)

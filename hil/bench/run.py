@@ -7,10 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+from hil.bench.supervisor import RunResult
 from hil.config import Config
 from hil.errors import HilError
 from hil.runtime.spec import BenchSpec
-from hil.runtime.supervisor import RunResult
 
 ENGINES = ("processes", "inproc")
 
@@ -55,11 +55,11 @@ def run_bench(spec: BenchSpec, path: Path, *, engine: str = "processes",
               on_status: Callable[[dict], None] | None = None, emulator: bool = True,
               on_started: Callable[[str], None] | None = None, wire: bool = False) -> RunResult:
     """Run the planned bench into the MCAP at `path` and say how it ended (`wire`: the in-process
-    engine on its wire model, `hil.runtime.inproc`)."""
+    engine on its wire model, `hil.bench.inproc`)."""
     if engine == "inproc":
-        from hil.runtime.inproc import InprocEngine
+        from hil.bench.inproc import InprocEngine
 
         return InprocEngine(spec, path, on_status, wire=wire).run()
-    from hil.runtime.supervisor import Supervisor
+    from hil.bench.supervisor import Supervisor
 
     return Supervisor(spec, path, on_status, emulator=emulator, on_started=on_started).run()
