@@ -124,8 +124,8 @@ class InprocEngine:
             left -= 1
             bus, msg = queue.popleft()
             now += hop
-            if self.t_run is not None and hop:
-                now = max(now, self.t_run + emu.k * T)
+            if hop and self.t_run is not None and now < (t := self.t_run + emu.k * T):
+                now = t
             self.now = now
             msg.timestamp = wall0 + now
             record(bus, msg)

@@ -64,12 +64,13 @@ class ControllerCore(Outbox):
         self.stale = self.corrupt = self.missed = 0
         self.singular = False
         self.hb_counter = 0
+        self.last = self.cfg.cycles - 1  # the run's last cycle
         Outbox.__init__(self)
         self.events: list[Event] = []
 
     @property
     def done(self) -> bool:
-        return self.k >= self.cfg.cycles - 1
+        return self.k >= self.last
 
     def _heartbeat(self, cycle: int) -> None:
         self.hb_counter += 1

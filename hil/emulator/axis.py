@@ -39,6 +39,11 @@ from firmware_sim.odrive import (AxisError, AxisState, ClearErrors, ControlMode,
                                  SetTrajVelLimit, SetVelGains)
 
 TWO_PI = 2.0 * math.pi
+# the modes and the state looked at every period, bound once: an Enum member costs 0.2 us a
+# lookup in Python 3.11, and the controller update looks at about five
+CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
+POSITION, VELOCITY, TORQUE = ControlMode.POSITION_CONTROL, ControlMode.VELOCITY_CONTROL, ControlMode.TORQUE_CONTROL
+PASSTHROUGH = InputMode.PASSTHROUGH
 
 
 # cyclic messages and the config field of their rate, in the order they go out when due together
@@ -149,13 +154,13 @@ class Axis:
 
     @property
     def armed(self) -> bool:
-        return self.state == AxisState.CLOSED_LOOP_CONTROL
+        return self.state == CLOSED_LOOP
 
     @property
     def torque_enabled(self) -> bool:
         """Armed in torque control: the setpoint `input_torque` is the torque (the bench's
         torque-mode servos). Use `armed` + `torque_command` for every control mode."""
-        return self.armed and self.control_mode == ControlMode.TORQUE_CONTROL
+        return self.state == CLOSED_LOOP and self.control_mode == TORQUE
 
     @property
     def torque_limit(self) -> float:
@@ -267,7 +272,7 @@ class Axis:
         axis; the next `tick` reports the change."""
         if pos_rev is not None:
             self.observe(pos_rev, self.vel_estimate if vel_rev_s is None else vel_rev_s)
-        if not self.armed:
+        if self.state != CLOSED_LOOP:
             self.torque_target = self.torque_estimate = 0.0
             return 0.0
         c = self.config
@@ -277,7 +282,7 @@ class Axis:
 
         # inputs -> setpoints
         im = self.input_mode
-        if im == InputMode.PASSTHROUGH:
+        if im == PASSTHROUGH:
             self.pos_setpoint, self.vel_setpoint, self.torque_setpoint = self.input_pos, self.input_vel, self.input_torque
         elif im == InputMode.VEL_RAMP:
             step = _clamp(self.input_vel - self.vel_setpoint, abs(dt * c.vel_ramp_rate))
@@ -302,7 +307,7 @@ class Axis:
         self.torque_setpoint = _clamp(self.torque_setpoint, t_lim)
 
         vel_des = self.vel_setpoint
-        if mode >= ControlMode.POSITION_CONTROL:
+        if mode >= POSITION:
             vel_des += self.pos_gain * (self.pos_setpoint - pos)
         if c.enable_vel_limit:
             vel_des = _clamp(vel_des, vel_lim)
@@ -311,7 +316,7 @@ class Axis:
 
         torque = self.torque_setpoint
         v_err = 0.0
-        if mode >= ControlMode.VELOCITY_CONTROL:
+        if mode >= VELOCITY:
             v_err = vel_des - vel
             torque += self.vel_gain * v_err + self.vel_integrator_torque
         elif c.enable_torque_mode_vel_limit:  # limitVel, controller.cpp:137-141
@@ -319,7 +324,7 @@ class Axis:
 
         limited = abs(torque) > t_lim
         torque = _clamp(torque, t_lim)
-        if mode < ControlMode.VELOCITY_CONTROL:
+        if mode < VELOCITY:
             self.vel_integrator_torque = 0.0
         else:
             if limited:

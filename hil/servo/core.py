@@ -25,7 +25,6 @@ even if no frame comes (bring-up and timeouts). Outputs accumulate in `frames` a
 
 from __future__ import annotations
 
-from enum import Enum
 from typing import NamedTuple
 
 import can
@@ -52,7 +51,11 @@ class Reference(NamedTuple):
     t: float  # receive time
 
 
-class Stage(Enum):
+class Stage:
+    """The servo's stages, each its status line's `state`. Plain strings, not an Enum: in
+    Python 3.11 an Enum member costs 0.2 us a lookup, and the servo looks at its stage
+    several times a poll."""
+
     WAIT_CONTROLLER = "wait_controller"
     BRINGUP = "bringup"
     RUN = "run"
@@ -320,7 +323,7 @@ class ServoCore(Outbox):
         return self.stage is Stage.DONE
 
     def status(self) -> dict:
-        state = "hold" if self.holding else self.stage.value
+        state = "hold" if self.holding else self.stage
         lat = sorted(self.loop_lat) or [0.0]
         self.loop_lat.clear()
         return {"state": "done" if self.done else state, "cycle": self.k, "stale": self.stale,

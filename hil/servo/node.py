@@ -48,7 +48,7 @@ class ServoNode(Node):
                 if msg is not None:
                     self._feed(bus, msg)
                 self._poll()
-                self.status.beat(state=stage.value, cycle=0)
+                self.status.beat(state=stage, cycle=0)
 
     def _wait_s(self) -> float:
         wake = self.core.next_wakeup()
