@@ -1,5 +1,5 @@
 """The controller process: `ControllerCore` on the control buses. The runner owns the buses,
-the clock and the waiting; every decision is the core's."""
+the clock and the waiting; what each frame means and when a cycle steps is the core's."""
 
 from __future__ import annotations
 

@@ -2,8 +2,8 @@
 
 Drive bus: ODrive CANSimple to its own axis. Control bus: AccRef (or TorqueRef) in, JointState and
 NodeStatus out. Kernel filters pass only this joint's frames and the controller's
-heartbeat. The runner owns the buses, the clock and the waiting; every decision is the
-core's.
+heartbeat. The runner owns the buses, the clock and the waiting (on the bus the core says
+it awaits); what each frame means and when a cycle steps is the core's.
 """
 
 from __future__ import annotations
