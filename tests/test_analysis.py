@@ -77,7 +77,7 @@ def node_status_period() -> int:
 
 
 def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, node_status_every: int | None = None,
-          edit=None, unrecorded: int = 0) -> list[dict]:
+          edit=None, unrecorded: int = 0, events: tuple[tuple[str, dict], ...] = ()) -> list[dict]:
     """Write a 3-joint paper-fig15 log of n cycles; `edit(frames)` may change the frame list
     (each a dict with t (ns), bus, msg, name, k) before it is recorded in time order."""
     node_status_every = node_status_every or node_status_period()
@@ -127,6 +127,8 @@ def build(path: Path, n: int = N, realtime: bool = False, truth: bool = True, no
     for f in sorted(frames, key=lambda f: f["t"]):  # receive order is time order
         f["msg"].timestamp = f["t"] / 1e9
         rec.record(f["bus"], f["msg"])
+    for name, fields in events:
+        rec.event(name, **fields)
     rec.stats["drive"].unrecorded_at_stop = unrecorded  # as a lagging recorder counts them at its stop
     rec.stop()
     return frames
@@ -183,6 +185,20 @@ def realtime(tmp_path_factory):
 
 
 # ------------------------------------------------------------------ integrity
+def test_the_text_report_names_the_periods_a_realtime_emulator_did_not_run(tmp_path):
+    from hil.analysis.text import render_text
+
+    path = tmp_path / "stalled.mcap"
+    build(path, n=100, realtime=True, events=(
+        ("skipped", {"node": "emulator", "cycle": 20, "count": 2}), ("skipped", {"node": "emulator", "cycle": 50,
+                                                                               "count": 3}),
+        ("slipped", {"node": "emulator", "cycle": 80, "count": 4, "shift_s": 0.004})))
+    text = render_text(inspect_log(path), width=200)
+    assert "emulator: 5 periods skipped after stalls" in text and "4 slipped" in text
+    build(path, n=100, realtime=True)
+    assert "periods skipped" not in render_text(inspect_log(path), width=200)
+
+
 def test_clean_log_has_no_faults(clean):
     r = clean[2]
     assert r["cycles"] == N and r["duration_s"] == pytest.approx(N * T)

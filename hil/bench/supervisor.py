@@ -92,6 +92,7 @@ class Supervisor:
         self.procs: list[Proc] = []
         self.sel = selectors.DefaultSelector()
         self.events: list[dict] = []
+        self.emulator_done = False  # its `done` event came: it has run its last period
         self.reason = ""
         self._stop_requested = False
         self.fault_proc: Proc | None = None
@@ -119,6 +120,8 @@ class Supervisor:
 
     def _forward(self, ev: dict) -> None:
         self.events.append(ev)
+        if ev.get("event") == "done" and ev.get("node") == "emulator":
+            self.emulator_done = True  # a flag, not a search: a stalling emulator sends thousands of events
         rec = self._recorder()
         if rec is None or rec.popen.stdin is None or rec.popen.poll() is not None:
             return
@@ -366,7 +369,7 @@ class Supervisor:
                         self._wait_emulator_done()
                     break
                 if not self.spec.lockstep and (
-                        self._emulator_done()
+                        self.emulator_done
                         or (not self.emulator and all(p.popen.poll() == 0 for p in self._role("servo")))):
                     # realtime: the plant's clock ends the run (or, with real drives, the servos'
                     # count of samples); the controller, which follows them, is then stopped
@@ -383,16 +386,12 @@ class Supervisor:
             for s, h in old.items():
                 signal.signal(s, h)
 
-    def _emulator_done(self) -> bool:
-        """The emulator has run its last period (its `done` event)."""
-        return any(e.get("node") == "emulator" and e.get("event") == "done" for e in self.events)
-
     def _wait_emulator_done(self) -> None:
         """The servos and the controller are through their last cycle: the emulator still steps
         the plant over it and sends its ground truth (its `done` event) before it is stopped,
         so a log holds the run's last period, however loaded the machine."""
         deadline = time.monotonic() + self.spec.cfg.runtime.lockstep_timeout_s
-        while time.monotonic() < deadline and not self._emulator_done():
+        while time.monotonic() < deadline and not self.emulator_done:
             self._pump(0.01)
             if self._check() or self._stop_requested:
                 return

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import time
 from pathlib import Path
 from typing import IO
@@ -16,7 +15,7 @@ import can
 from hil.recorder.core import RecorderCore
 from hil.logfile.model import RawFrame
 from hil.recorder.writer import MCAPRecorder, frame_of
-from hil.runtime.lifecycle import Node
+from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
 
 BATCH_S = 0.002
@@ -76,28 +75,23 @@ class RecorderNode(Node):
         self._buses += list(self.bus.values())
         self.core = RecorderCore(self.spec, self.path)
         self.rec = self.core.rec
-        self._fds = {b.fileno(): (name, b) for name, b in self.bus.items()}
+        self.rx = BusGroup(self.bus)
 
     def _poll(self, timeout: float) -> int:
         """Record what is queued, up to POLL_MAX frames a bus; the largest batch a bus gave
         (POLL_MAX: that bus has a backlog)."""
-        fds = list(self._fds)
-        if self.events_in is not None:
-            fds.append(self.events_in.fileno())
-        ready, _, _ = select.select(fds, [], [], timeout)
+        names, events = self.rx.ready(timeout, () if self.events_in is None else (self.events_in.fileno(),))
         n = 0
-        for fd in ready:
-            if fd in self._fds:
-                name, b = self._fds[fd]
-                # bounded, so a recorder that falls behind still beats its heartbeat; what
-                # it cannot take stays queued (and a kernel drop would be counted)
-                frames = queued_frames(b, POLL_MAX)
-                record = self.rec.record_frame
-                for frame in frames:
-                    record(name, *frame)
-                n = max(n, len(frames))
-            else:
-                self._read_events()
+        record = self.rec.record_frame
+        for name in names:
+            # bounded, so a recorder that falls behind still beats its heartbeat; what it
+            # cannot take stays queued (and a kernel drop would be counted)
+            frames = queued_frames(self.bus[name], POLL_MAX)
+            for frame in frames:
+                record(name, *frame)
+            n = max(n, len(frames))
+        if events:
+            self._read_events()
         return n
 
     def _read_events(self) -> None:

@@ -15,7 +15,7 @@ import select
 import signal
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import IO, Callable
 
@@ -156,6 +156,16 @@ class BusGroup:
                     return name, msg
             if time.monotonic() >= deadline:
                 return None
+
+    def ready(self, timeout: float, also: Sequence[int] = ()) -> tuple[list[str], list[int]]:
+        """The buses with frames queued and which of the other file descriptors `also` are
+        readable, waiting up to `timeout` for any, in one select() (an interface without a
+        socket counts as ready)."""
+        if self.fds is None:
+            return list(self.buses), select.select(list(also), [], [], timeout)[0] if also else []
+        fds = self.fds
+        ready, _, _ = select.select([*self._fd_list, *also], [], [], max(0.0, timeout))
+        return [fds[fd] for fd in ready if fd in fds], [fd for fd in ready if fd not in fds]
 
     def drain(self, handle: Callable[[str, can.Message], None]) -> int:
         """`drain` of each bus: every frame already queued, `handle(name, frame)`."""
