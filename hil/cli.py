@@ -205,6 +205,11 @@ def up(
     (typer.echo if not res.ok else say)(  # a failed run says why, quiet or not
         f"hil: {res.reason}: {res.cycles}/{res.expected_cycles} cycles in {res.wall_s:.1f} s "
         f"({rate:.0f} cycles/s incl. start-up); frames {frames}", err=True)
+    skipped, slipped = res.periods_not_run
+    if skipped or slipped:
+        say(f"hil: not real time: the emulator skipped {skipped} and slipped {slipped} of {res.expected_cycles} "
+            "periods (this machine did not hold the period; `hil inspect` counts the misses; --lockstep and "
+            "--engine inproc do not depend on its speed)", err=True)
     if not res.path.exists():
         typer.echo(f"hil: no log was written: the recorder had not created {res.path}", err=True)
         raise typer.Exit(max(res.exit_code, 1))

@@ -291,6 +291,18 @@ def test_emulator_skip_integrates_missed_periods_and_says_which():
     assert emu.take() == []  # no stale sample is sent
 
 
+def test_a_run_says_how_many_periods_its_emulator_did_not_run_in_time():
+    from hil.bench.supervisor import RunResult
+
+    emu = EmulatorCore(spec(lockstep=False))
+    emu.skip(4)
+    emu.slip(3)
+    emu.finish()  # its done event, as the runner reports it to the supervisor
+    events = [{"node": "emulator", "event": e.name, **e.fields()} for e in emu.events]
+    assert RunResult(None, True, "complete", 10, 10, 1.0, events, {}).periods_not_run == (4, 3)
+    assert RunResult(None, True, "complete", 10, 10, 1.0, [], {}).periods_not_run == (0, 0)
+
+
 def test_emulator_withholds_a_dropped_out_encoder_and_leaves_its_loss_to_the_servo():
     cfg = one_drive_bus(config.load("fault-encoder-dropout")[0])
     (f,) = cfg.faults
