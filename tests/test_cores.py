@@ -295,6 +295,7 @@ def test_a_run_says_how_many_periods_its_emulator_did_not_run_in_time():
     from hil.bench.supervisor import RunResult
 
     emu = EmulatorCore(spec(lockstep=False))
+    emu.start(0.0)
     emu.skip(4)
     emu.slip(3)
     emu.finish()  # its done event, as the runner reports it to the supervisor
