@@ -129,7 +129,7 @@ class Supervisor:
 
     def _forward(self, ev: dict) -> None:
         self.events.append(ev)
-        if ev.get("event") == "done" and ev.get("node") == "emulator":
+        if ev.get("event") == Done.name and ev.get("node") == "emulator":
             self.emulator_done = True  # a flag, not a search: a stalling emulator sends thousands of events
         rec = self._recorder()
         if rec is None or rec.popen.stdin is None or rec.popen.poll() is not None:

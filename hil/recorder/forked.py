@@ -26,10 +26,10 @@ from hil.recorder.core import RecorderCore
 from hil.runtime.spec import BenchSpec
 
 BATCH = 512  # frames and events a pipe message: pickling per batch is ~0.2 us a frame
-# how far the writer may lag, in bytes sent and not yet read: the kernel's default (208 KiB,
-# about 6 batches) blocked a 12-joint engine about 10 % of its time on the writer's bursts
-# (a chunk compressed at once), though the writer does less a frame; the kernel caps it at
-# net.core.wmem_max
+# how far the writer may lag, in bytes sent and not yet read: with the kernel's default
+# (208 KiB, about 6 batches) a 12-joint engine spent about 10 % of its time blocked on the
+# writer, though the writer does less a frame (it works in bursts); the kernel caps the
+# size at net.core.wmem_max
 SEND_BUFFER = 4 << 20
 STOP_TIMEOUT_S = 60.0  # for the child to write what it was sent and finalize the file
 _EVENT = ""  # the bus name of an event item
