@@ -30,8 +30,14 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 
 VNG_FLAGS = ["--disable-kvm", "--force-9p", "--memory", "1G", "--cpus", "2"]
+# A boot that has not started the script by then has hung (seen once in CI: a TCG guest
+# silent for 30 min, where a boot takes 1-2 min even on a slow day): it is killed and the VM
+# booted once more, within the same overall timeout
+BOOT_TIMEOUT_S = float(os.environ.get("VMRUN_BOOT_TIMEOUT", "600"))
+BOOTS = 2
 
 
 def _kernel() -> str | None:
@@ -101,6 +107,10 @@ def _kill_group(proc: subprocess.Popen) -> None:
             pass
 
 
+class _BootHung(Exception):
+    pass
+
+
 def run_in_vm(
     script: str, timeout: float = 300, cwd: str | None = None
 ) -> subprocess.CompletedProcess:
@@ -109,10 +119,26 @@ def run_in_vm(
     Raises subprocess.TimeoutExpired (after killing the VM) on timeout and
     RuntimeError if the VM tooling is unavailable.  If the VM dies before the
     script finishes, returncode is vng's (or 255) and a note goes to stderr.
+    A boot that has not started the script within BOOT_TIMEOUT_S is killed and
+    tried once more (a note goes to stderr), all within `timeout`.
     """
     ok, why = vm_available()
     if not ok:
         raise RuntimeError("VM not available: " + why)
+    deadline = time.monotonic() + timeout
+    notes = ""
+    for boot in range(1, BOOTS + 1):
+        try:
+            res = _boot_and_run(script, deadline, cwd, last=boot == BOOTS)
+        except _BootHung as hung:
+            notes += f"[vmrun] boot {boot} hung: {hung}; booting again\n"
+            continue
+        res.stderr = notes + res.stderr
+        return res
+    raise AssertionError("unreachable: the last boot is not retried")
+
+
+def _boot_and_run(script: str, deadline: float, cwd: str | None, last: bool) -> subprocess.CompletedProcess:
     cwd = os.path.realpath(cwd or os.getcwd())
     py = _interpreter()
     with tempfile.TemporaryDirectory(prefix="vmrun-") as tmp:
@@ -122,7 +148,7 @@ def run_in_vm(
             f.write(script)
         # Long scripts can't go on the kernel cmdline (vng passes --exec there),
         # so the wrapper runs the script from a shared dir and records its rc.
-        wrapper = os.path.join(tmp, "wrapper.sh")
+        wrapper, started = os.path.join(tmp, "wrapper.sh"), os.path.join(tmp, "started")
         with open(wrapper, "w") as f:
             q = shlex.quote
             env = ""
@@ -131,6 +157,7 @@ def run_in_vm(
             if os.environ.get("PYTHONPATH"):
                 env += f"export PYTHONPATH={q(os.environ['PYTHONPATH'])}\n"
             f.write(
+                f": > {q(started)}\n"  # booted: the guest runs the script
                 f"export VMRUN_PYTHON={q(py)}\n"
                 f"export PATH={q(os.path.dirname(py))}:/usr/local/sbin:/usr/local/bin:"
                 "/usr/sbin:/usr/bin:/sbin:/bin\n"
@@ -147,12 +174,22 @@ def run_in_vm(
         proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 start_new_session=True)
+        t_boot = time.monotonic()
         try:
-            out, err = proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired as e:
-            _kill_group(proc)
-            out, err = proc.communicate()
-            raise subprocess.TimeoutExpired(cmd, timeout, out, err) from e
+            while True:
+                try:  # a retried communicate() loses no output
+                    out, err = proc.communicate(timeout=min(5.0, max(0.1, deadline - time.monotonic())))
+                    break
+                except subprocess.TimeoutExpired as e:
+                    now = time.monotonic()
+                    if not last and now - t_boot > BOOT_TIMEOUT_S and not os.path.exists(started):
+                        _kill_group(proc)
+                        proc.communicate()
+                        raise _BootHung(f"the script had not started {now - t_boot:.0f} s after the boot began") from e
+                    if now >= deadline:
+                        _kill_group(proc)
+                        out, err = proc.communicate()
+                        raise subprocess.TimeoutExpired(cmd, now - t_boot, out, err) from e
         except BaseException:
             _kill_group(proc)
             raise
