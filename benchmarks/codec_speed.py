@@ -6,15 +6,16 @@ cantools' own `Message.encode` / `Message.decode` of the same frame in the same 
 
 Every figure is the best of `--repeat` timings of a loop of at least `--min-time` seconds,
 in microseconds per call (the machine is noisy: the best is the least disturbed). A builder
-is what a node calls to make a frame: values in, a `can.Message` with counter and E2E CRC out
-(3 joints, data ID 0x1234, as `hil up` runs). A decoder takes (frame id, payload) and returns
+is what a node calls to make a frame: values in, a `Frame` (`hil.protocol.frame`) with counter
+and E2E CRC out (3 joints, data ID 0x1234, as `hil up` runs). A decoder takes (frame id, payload) and returns
 the checked values (length and CRC checked). The cantools reference does less: it packs or
-unpacks the payload alone, no CRC, no can.Message (`scaling=True, strict=False` and
+unpacks the payload alone, no CRC, no frame object (`scaling=True, strict=False` and
 `decode_choices=False`, as the bench would need); `x cantools` is its time over ours.
 
 Prints one line per figure, then a JSON object: `us_per_call.<name>` (ours),
 `cantools_us_per_call.<name>` and `x_cantools.<name>` where there is a reference, and the
-parts (`crc8_j1850 over 20 bytes`, `can.Message(...)`, python-can's constructor).
+parts (`crc8_j1850 over 20 bytes`; `can.Message(...)`, python-can's constructor, which a
+runner calls once a frame it sends, `hil.transport.bus.to_message`).
 """
 
 from __future__ import annotations

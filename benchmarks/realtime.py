@@ -2,6 +2,7 @@
 """Realtime at 1 kHz on this machine, next to the machine's own floors measured in the same run.
 
     python benchmarks/realtime.py [--duration 10] [--repeat 3] [--rt | --both] [--scenario paper-fig15]
+                                  [--designs servos-in-one,recorder-in-emulator,three]
 
 Three things at 1 kHz, judged by one rule: cycle k is missed when its work is not done by
 deadline k+1.
@@ -17,6 +18,10 @@ deadline k+1.
   receive-only recorder polls every bus (control, the drive buses, sim) as the bench's does.
   The frames carry the cycle number; the misses come from the bare recorder's kernel receive
   times, as the bench's come from its log.
+- With `--designs`: the bare chain of designs with fewer processes, in the same repeat, each
+  the floor its design would have: the servos in one process (`servos-in-one`, 4 processes),
+  the recorder inside the emulator, reading every bus in the calm part of each period
+  (`recorder-in-emulator`, 5), or both (`three`, 3).
 - The empty loop: in another process at the same time as either (it starts before and ends
   after), absolute 1 ms deadlines on the same monotonic clock with the same busy-wait tail,
   doing no work. Its work is done when it wakes up.
@@ -220,11 +225,13 @@ def _fresh(msg: can.Message) -> bool:
     return msg.timestamp > 0 and time.time() - msg.timestamp < 0.5 * T
 
 
-def _rt_emulator(cycles, busy, ready, go, out, rt):
+def _rt_emulator(cycles, busy, ready, go, out, rt, record_to=None):
     """Sample k (3 encoder frames, each on its joint's drive bus) at t0 + k T, at SCHED_FIFO 80
     from the sleep before it until it is sent and 55 after (with --rt); the truth of k-1 at
     mid-period, on the sim channel; the torques of k, from every drive bus, until T/4 before the
-    next deadline; a stall's missed periods skipped, as the bench's emulator."""
+    next deadline; a stall's missed periods skipped, as the bench's emulator. With `record_to`
+    (a design with the recorder inside the emulator), it also takes every bus's frames in bulk
+    once the torques are in, as the recorder process would, and saves them there."""
     from hil.runtime.lifecycle import BusGroup, Clock
     from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 
@@ -237,6 +244,7 @@ def _rt_emulator(cycles, busy, ready, go, out, rt):
     rx = BusGroup(drives)
     _bus("control", [RECORDER_STATUS])  # the bench's emulator hears only the recorder there
     sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_tx`
+    recorder = _Recording() if record_to else None
     clock = Clock()
     ready.release()
     go.wait()
@@ -273,8 +281,14 @@ def _rt_emulator(cycles, busy, ready, go, out, rt):
                 late += 1  # the bench holds the previous setpoint of a late axis
                 break
             got += _k(one[1]) == k
+        if recorder is not None:  # the calm part of the period: the next sample is T/4 away at least
+            recorder.poll()
         k += 1
     np.savez(out, t0_wall_ns=t0_wall, skips=np.array(skips, dtype=np.int64).reshape(-1, 2), late=late)
+    if recorder is not None:
+        while recorder.poll():
+            pass
+        recorder.save(record_to, cycles)
 
 
 def _rt_servo(j, ready, stop, rt):
@@ -334,46 +348,92 @@ def _rt_controller(ready, stop, rt):
             sent = k
 
 
+class _Recording:
+    """What the bare recorder does: every bus (the sim channel too) read in bulk with the
+    kernel's receive times (`hil.recorder.node`'s POLL_MAX frames a bus and poll), sorted out
+    only after the run."""
+
+    def __init__(self):
+        from hil.recorder.node import POLL_MAX, RCVBUF
+
+        self.limit = POLL_MAX
+        self.buses = [_bus(b, rcvbuf=RCVBUF) for b in layout().buses]
+        self.fds = {b.fileno(): b for b in self.buses}
+        self.got: list[list] = []
+
+    def poll(self) -> int:
+        n = 0
+        for fd in select.select(list(self.fds), [], [], 0.0)[0]:
+            frames = self.fds[fd].recv_frames(self.limit)
+            self.got.append(frames)
+            n += len(frames)
+        return n
+
+    def save(self, out: str, cycles: int) -> None:
+        enc_ids = {(j << 5) | ENC for j in range(N_JOINTS)}
+        ts = np.full(cycles, np.inf)
+        acc = np.full((N_JOINTS, cycles), np.nan)
+        for frames in self.got:
+            for t, fid, _ext, _fd, _brs, data in frames:
+                k = int.from_bytes(data[:4], "little")
+                if not 0 <= k < cycles:
+                    continue
+                if fid in enc_ids:
+                    ts[k] = min(ts[k], t)
+                elif ACC <= fid < ACC + N_JOINTS:
+                    acc[fid - ACC, k] = t  # of a cycle seen twice, the later frame, as `by_cycle`
+        ts[np.isinf(ts)] = np.nan
+        np.savez(out, ts=ts, done=acc.max(axis=0),
+                 dropped=sum(int(getattr(b, "rx_dropped", 0)) for b in self.buses))
+
+
 def _rt_recorder(stop, ready, out, cycles, rt):
-    """Receive-only, scheduled and polling as the bench's recorder (`hil.recorder.node`): every
-    frame taken in bulk with its kernel receive time, sorted out only after the run."""
-    from hil.recorder.node import BATCH_S, POLL_MAX, RCVBUF
+    """Receive-only, scheduled and polling as the bench's recorder (`hil.recorder.node`)."""
+    from hil.recorder.node import BATCH_S
 
     _name("recorder")
     if not rt:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    buses = [_bus(b, rcvbuf=RCVBUF) for b in layout().buses]  # every bus, the sim channel too
-    fds = {b.fileno(): b for b in buses}
-    got: list[list] = []
+    rec = _Recording()
     ready.release()
-
-    def poll() -> int:
-        n = 0
-        for fd in select.select(list(fds), [], [], 0.0)[0]:
-            frames = fds[fd].recv_frames(POLL_MAX)
-            got.append(frames)
-            n += len(frames)
-        return n
-
     while not stop.is_set():
-        if poll() < POLL_MAX:
+        if rec.poll() < rec.limit:
             time.sleep(BATCH_S)
-    while poll():
+    while rec.poll():
         pass
-    enc_ids = {(j << 5) | ENC for j in range(N_JOINTS)}
-    ts = np.full(cycles, np.inf)
-    acc = np.full((N_JOINTS, cycles), np.nan)
-    for frames in got:
-        for t, fid, _ext, _fd, _brs, data in frames:
-            k = int.from_bytes(data[:4], "little")
-            if not 0 <= k < cycles:
-                continue
-            if fid in enc_ids:
-                ts[k] = min(ts[k], t)
-            elif ACC <= fid < ACC + N_JOINTS:
-                acc[fid - ACC, k] = t  # of a cycle seen twice, the later frame, as `by_cycle`
-    ts[np.isinf(ts)] = np.nan
-    np.savez(out, ts=ts, done=acc.max(axis=0), dropped=sum(int(getattr(b, "rx_dropped", 0)) for b in buses))
+    rec.save(out, cycles)
+
+
+def _rt_servos(ready, stop, rt):
+    """Every joint's servo in one process (a design with one servo process, not the bench's):
+    each encoder frame answered as `_rt_servo` answers it, from one wait on every drive bus."""
+    from hil.runtime.lifecycle import BusGroup
+
+    _name("servos")
+    _rt("servo", rt)
+    lay = layout()
+    drives = {b: _bus(b, [(j << 5) | ENC for j in range(N_JOINTS) if lay.drive[j] == b]) for b in lay.drives}
+    controls = {b: _bus(b, [ACC + j for j in range(N_JOINTS) if lay.control[j] == b]) for b in lay.controls}
+    rx = BusGroup(drives)
+    ready.release()
+    while True:
+        one = rx.recv(0.05)
+        if one is None:
+            if stop.is_set():
+                return
+            continue
+        newest = {one[1].arbitration_id: one[1]}
+        if not _fresh(one[1]):  # a stall held us up: take the backlog, act on each joint's newest
+            for drive in drives.values():
+                while (m := drive.recv(0.0)) is not None:
+                    newest[m.arbitration_id] = m
+        for fid, msg in newest.items():
+            j, k = fid >> 5, _k(msg)
+            control = controls[lay.control[j]]
+            while (ref := control.recv(0.0)) is not None and _k(ref) < k - 1:
+                pass  # the AccRefs of k-1 cannot be queued behind anything newer
+            control.send(_frame(JS + j, 20, k))
+            drives[lay.drive[j]].send(_frame((j << 5) | TORQUE, 8, k, fd=False))
 
 
 # ------------------------------------------------------------------ runs
@@ -457,16 +517,31 @@ def _order(name: str) -> tuple:
     return (roles.index(role) if role in roles else len(roles), name)
 
 
-def run_bare(a, tmp: str, rt: bool, busy: float, cycles: int) -> dict:
+# the bare chain's designs: the bench's six processes, and alternatives with fewer, each the
+# floor its design would have (the same frames, hops and schedule; fewer processes to wake)
+DESIGNS = {
+    "six": "recorder, emulator, a servo per joint, controller (the bench's)",
+    "servos-in-one": "recorder, emulator, one servo process, controller",
+    "recorder-in-emulator": "the emulator recording in its calm phase, a servo per joint, controller",
+    "three": "the emulator recording, one servo process, controller",
+}
+
+
+def run_bare(a, tmp: str, rt: bool, busy: float, cycles: int, design: str = "six") -> dict:
     empty, evt = _empty(mp.get_context("spawn"), a.duration + 3.0, busy, f"{tmp}/empty.npz", rt)
     layout()  # resolved once, here: the forked processes inherit it
     ctx = mp.get_context("fork")
     ready, go, stop = ctx.Semaphore(0), ctx.Event(), ctx.Event()
-    procs = {"recorder": ctx.Process(target=_proc, args=(_rt_recorder, stop, ready, f"{tmp}/rec.npz", cycles, rt)),
-             "emulator": ctx.Process(target=_proc, args=(_rt_emulator, cycles, busy, ready, go, f"{tmp}/emu.npz",
-                                                         rt))}
-    for j in range(N_JOINTS):
-        procs[f"servo{j}"] = ctx.Process(target=_proc, args=(_rt_servo, j, ready, stop, rt))
+    recording = design in ("recorder-in-emulator", "three")
+    procs = {} if recording else {
+        "recorder": ctx.Process(target=_proc, args=(_rt_recorder, stop, ready, f"{tmp}/rec.npz", cycles, rt))}
+    procs["emulator"] = ctx.Process(target=_proc, args=(_rt_emulator, cycles, busy, ready, go, f"{tmp}/emu.npz",
+                                                        rt, f"{tmp}/rec.npz" if recording else None))
+    if design in ("servos-in-one", "three"):
+        procs["servos"] = ctx.Process(target=_proc, args=(_rt_servos, ready, stop, rt))
+    else:
+        for j in range(N_JOINTS):
+            procs[f"servo{j}"] = ctx.Process(target=_proc, args=(_rt_servo, j, ready, stop, rt))
     procs["controller"] = ctx.Process(target=_proc, args=(_rt_controller, ready, stop, rt))
     watch = None
     try:
@@ -491,8 +566,8 @@ def run_bare(a, tmp: str, rt: bool, busy: float, cycles: int) -> dict:
                 p.kill()
                 p.join()
         empty.join()
-    if procs["emulator"].exitcode != 0 or procs["recorder"].exitcode != 0:
-        raise SystemExit("bare chain: the emulator or the recorder failed")
+    if any(procs[n].exitcode != 0 for n in ("emulator", "recorder") if n in procs):
+        raise SystemExit(f"bare chain ({design}): the emulator or the recorder failed")
     emu, rec = np.load(f"{tmp}/emu.npz"), np.load(f"{tmp}/rec.npz")
     sampled = np.ones(cycles, bool)
     for k0, count in emu["skips"]:
@@ -502,6 +577,7 @@ def run_bare(a, tmp: str, rt: bool, busy: float, cycles: int) -> dict:
          "t0": int(emu["t0_wall_ns"]), "emu": {"skipped": int(cycles - len(sched))}, "dropped": int(rec["dropped"])}
     res = judge(b, np.load(f"{tmp}/empty.npz"))
     res["late_torques"] = int(emu["late"])
+    res["design"] = design
     res["cost"] = watch.costs(b["t0"], cycles, b["ts"])
     return res
 
@@ -545,7 +621,13 @@ def main() -> None:
     ap.add_argument("--no-bare", action="store_true", help="the bench and the empty loop only")
     ap.add_argument("--no-perf", dest="perf", action="store_false", help="no syscall counts with perf")
     ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the runs' MCAPs in DIR")
+    ap.add_argument("--designs", default="", metavar="D,D",
+                    help="also the bare chain of other designs, each repeat: " + "; ".join(
+                        f"{k}: {v}" for k, v in DESIGNS.items() if k != "six"))
     a = ap.parse_args()
+    designs = [d for d in a.designs.split(",") if d]
+    if bad := [d for d in designs if d not in DESIGNS]:
+        ap.error(f"--designs: unknown {', '.join(bad)}; expected some of {', '.join(DESIGNS)}")
     netns.enter()
     from hil import config
 
@@ -565,6 +647,9 @@ def main() -> None:
                 run["loadavg_bare"] = [round(x, 2) for x in os.getloadavg()]
                 with tempfile.TemporaryDirectory() as tmp:
                     run["bare"] = run_bare(a, tmp, rt, busy, cycles)
+            for d in designs:  # beside the bench and its own bare chain, in the same minutes
+                with tempfile.TemporaryDirectory() as tmp:
+                    run[f"bare {d}"] = run_bare(a, tmp, rt, busy, cycles, d)
             runs.append(run)
             bb, br = run["bench"], run.get("bare")
             line = (f"run {i + 1} {'--rt ' if rt else 'plain'}: load {run['loadavg'][0]:.2f}  "
@@ -573,6 +658,10 @@ def main() -> None:
                 line += (f"  bare chain {br['miss_rate_pct']:.2f} % (empty loop {br['empty_loop_miss_rate_pct']:.2f} %)"
                          f"  CPU/cycle bench {_cpu_sum(run['bench']) or 0:.0f} us, bare {_cpu_sum(br) or 0:.0f} us")
             print(line, flush=True)
+            for d in designs:
+                bd = run[f"bare {d}"]
+                print(f"    bare chain, {d}: {bd['miss_rate_pct']:.2f} % (empty loop {bd['empty_loop_miss_rate_pct']:.2f} %)"
+                      f"  CPU/cycle {_cpu_sum(bd) or 0:.0f} us", flush=True)
 
     print()
     print(node_cost.LEGEND)
@@ -580,13 +669,13 @@ def main() -> None:
     for rt in modes:
         mine = [r for r in runs if r["rt"] == rt]
         tag = "--rt" if rt else "plain"
-        for kind in ("bench", "bare"):
+        for kind in ("bench", "bare", *(f"bare {d}" for d in designs)):
             sel = [r[kind] for r in mine if kind in r]
             if not sel or not any(s.get("cost") for s in sel):
                 continue
             rows = _median_rows(sel)
             nodes = [n for n in rows if n not in ("supervisor", "empty loop")]
-            what = "hil up" if kind == "bench" else "bare chain"
+            what = "hil up" if kind == "bench" else "bare chain" if kind == "bare" else f"bare chain, {kind[5:]}"
             print(node_cost.table(f"{what}, {tag}: per cycle, median of {len(sel)} runs (steady part of each)",
                                   rows, nodes, ["supervisor", "empty loop"]))
             print("CPU us per cycle, each run: " + "; ".join(
@@ -625,6 +714,9 @@ def main() -> None:
                                        for r in mine if "bare" in r],
             "bench_over_bare_cpu": [_ratio(_cpu_sum(r["bench"]), _cpu_sum(r["bare"])) for r in mine if "bare" in r],
             "loadavg_1min": [r["loadavg"][0] for r in mine],
+            "bare_designs": {d: {"miss_rate_pct": [r[f"bare {d}"]["miss_rate_pct"] for r in mine],
+                                 "cpu_us_per_cycle": [_cpu_sum(r[f"bare {d}"]) and round(_cpu_sum(r[f"bare {d}"]))
+                                                      for r in mine]} for d in designs},
         }
     print(json.dumps({"duration_s": a.duration, "scenario": a.scenario, "wall_s": round(time.monotonic() - t_start),
                       "summary": summary, "runs": runs}, indent=1, default=_jsonable))

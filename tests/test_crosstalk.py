@@ -156,6 +156,7 @@ def test_another_runs_frames_during_a_run_are_counted_corrupt_never_applied(tmp_
         import json, subprocess, threading
         import can
         from hil.protocol.codec import ControlCodec, resolve_control_db
+        from hil.transport.bus import to_message
         cc = ControlCodec(resolve_control_db(3), data_id={foreign_id})
         stop = threading.Event()
         sent = [0]
@@ -164,8 +165,8 @@ def test_another_runs_frames_during_a_run_are_counted_corrupt_never_applied(tmp_
             k = 0
             while not stop.wait(0.0005):
                 for j in range(3):
-                    bus.send(cc.acc_ref(j, 400.0, counter=k))
-                    bus.send(cc.joint_state(j, counter=k, Q=1.0, Qd=2.0))
+                    bus.send(to_message(cc.acc_ref(j, 400.0, counter=k)))  # as another bench sends them
+                    bus.send(to_message(cc.joint_state(j, counter=k, Q=1.0, Qd=2.0)))
                 sent[0] += 6
                 k = (k + 1) & 0xFF
             bus.shutdown()

@@ -101,3 +101,28 @@ def test_the_node_framework_imports_no_role_and_no_bench(rel):
 def test_a_role_does_not_import_the_composition_of_a_bench(role):
     for p in sorted((ROOT / role.replace(".", "/")).glob("*.py")):
         assert "hil.bench" not in _hil_imports(p), f"{p.relative_to(ROOT)} imports hil.bench"
+
+
+FRAME_USERS = ["hil/servo/core.py", "hil/controller/core.py", "hil/emulator/core.py", "hil/recorder/core.py",
+               "hil/runtime/outbox.py", "hil/runtime/contract.py", "hil/runtime/faults.py", "hil/protocol/codec.py",
+               "hil/protocol/cansimple.py", "hil/protocol/frame.py", "hil/bench/inproc.py", "hil/bench/wire.py"]
+
+
+@pytest.mark.parametrize("rel", FRAME_USERS)
+def test_python_can_is_the_transports_type_not_the_cores(rel):
+    assert "can" not in imported(ROOT / rel), f"{rel} imports python-can: its frames are hil.protocol.frame.Frame"
+
+
+def test_a_received_message_reads_as_a_frame_and_a_frame_is_sent_as_one():
+    import can
+
+    from hil.protocol.frame import Frame
+    from hil.transport.bus import to_message
+
+    for kw in ({"is_fd": True, "bitrate_switch": True}, {"is_extended_id": True}, {"is_remote_frame": True, "dlc": 8}):
+        kw = {"is_extended_id": False, **kw}  # python-can's default is an extended id, a Frame's a standard one
+        data = b"" if kw.get("is_remote_frame") else b"\x01\x02\x03"
+        f = Frame(0x123, bytearray(data), timestamp=1.5, **kw)
+        m = can.Message(arbitration_id=0x123, data=data, timestamp=1.5, check=False, **kw)
+        assert all(getattr(m, a) == getattr(f, a) for a in Frame.__slots__), kw  # what a core reads
+        assert all(getattr(to_message(f), a) == getattr(m, a) for a in Frame.__slots__), kw

@@ -29,6 +29,7 @@ from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
 from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, BusGroup
 from hil.runtime.spec import BenchSpec
+from hil.transport.bus import to_message
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
 RECORDER_GRACE_S = 5.0  # the recorder drains and finalizes: this long, and longer while it still reports
@@ -326,7 +327,7 @@ class Supervisor:
             # sends only (Estop to a dead servo's axis), so its receive queue stays small; the
             # frames are built now, so that a fault costs a send and no DBC resolution
             self.drive_tx = {b: self.spec.open_tx(b) for b in self.spec.drive_buses}
-            self.estop_frames = {j.node_id: self.spec.drive.estop(j.node_id) for j in cfg.joints}
+            self.estop_frames = {j.node_id: to_message(self.spec.drive.estop(j.node_id)) for j in cfg.joints}
             order = [("recorder", "recorder", None)]
             if self.emulator:
                 order.append(("emulator", "emulator", None))

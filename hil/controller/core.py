@@ -17,7 +17,6 @@ sends what `take()` gives.
 
 from __future__ import annotations
 
-import can
 import numpy as np
 
 from hil import config as config_mod
@@ -27,6 +26,7 @@ from hil.kinematics import Kinematics, load_model
 from hil.logfile.events import Event, Resynced, Singularity, SingularityCleared
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
 from hil.protocol.counters import STATUS_PERIOD_S, ahead, behind, counter, status_due
+from hil.protocol.frame import Frame
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
@@ -78,7 +78,7 @@ class ControllerCore(Outbox):
             self.emit(bus, self.cc.node_status(NODE_CONTROLLER, NodeRole.CONTROLLER, NodeState.RUN,
                                                cycle, 0, self.stale, self.hb_counter))
 
-    def on_frame(self, bus: str, msg: can.Message) -> None:
+    def on_frame(self, bus: str, msg: Frame) -> None:
         j = self.js_ids.get(msg.arbitration_id)
         if j is None:
             return

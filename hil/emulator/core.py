@@ -30,7 +30,6 @@ ground truth on the sim channel (dbc/sim.dbc). It owns the bench's cycle.
 
 from __future__ import annotations
 
-import can
 import numpy as np
 
 from hil import config as config_mod
@@ -42,6 +41,7 @@ from hil.logfile.events import AxisStateChanged, Done, Event, FaultInjected, Ski
 from hil.protocol.cansimple import command_of
 from hil.protocol.codec import CAN_CLASSIC_MAX, NODE_RECORDER
 from hil.protocol.counters import counter
+from hil.protocol.frame import Frame
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import SIM_BUS, BenchSpec
 
@@ -95,7 +95,7 @@ class EmulatorCore(Outbox):
         self.t_start: float | None = None
         self.t_wait = 0.0
         self.truth: tuple[int, Sample, int] | None = None  # ground truth of the last period
-        self.latched: list[tuple[str, can.Message]] = []  # lockstep: (bus, command) held for the next period
+        self.latched: list[tuple[str, Frame]] = []  # lockstep: (bus, command) held for the next period
         self.pending: set[int] = set()  # axes in torque control whose torque for this cycle is not in
         self.recorder_cycle: int | None = None
         self.flow_window: int | None = None  # lockstep: cycles the recorder may trail (None: unbounded)
@@ -119,7 +119,7 @@ class EmulatorCore(Outbox):
         return NodeFault(self.name, self.k, reason)
 
     # ------------------------------------------------------------------ inputs
-    def on_frame(self, bus: str, msg: can.Message) -> None:
+    def on_frame(self, bus: str, msg: Frame) -> None:
         if bus == "control":
             if msg.arbitration_id == self.rec_id:
                 try:

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 from dataclasses import astuple
 
-import can
-
 from firmware_sim.odrive import (ClearErrors, DriveCommand, Estop, SetAbsolutePosition, SetAxisState,
                                  SetControllerMode, SetInputPos, SetInputTorque, SetInputVel, SetLimits, SetPosGain,
                                  SetTrajAccelLimits, SetTrajInertia, SetTrajVelLimit, SetVelGains)
 from hil.errors import EncodeError
 from hil.protocol.codec import DriveCodec
+from hil.protocol.frame import Frame
 
 COMMANDS: dict[str, tuple[type, tuple[str, ...], type]] = {  # DBC message: (class, its signals, value type)
     "Set_Axis_State": (SetAxisState, ("Axis_Requested_State",), int),
@@ -47,7 +46,7 @@ def command_of(message: str, signals: dict) -> DriveCommand | None:
     return cls(*(kind(signals[n]) for n in names))
 
 
-def command_frame(dc: DriveCodec, node: int, cmd: DriveCommand) -> can.Message:
+def command_frame(dc: DriveCodec, node: int, cmd: DriveCommand) -> Frame:
     if isinstance(cmd, SetInputTorque):  # the hot ones through their compiled builders
         return dc.set_input_torque(node, cmd.torque)
     if isinstance(cmd, SetAxisState):

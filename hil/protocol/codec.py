@@ -20,13 +20,13 @@ from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from pathlib import Path
 
-import can
 import cantools
 import crcmod
 from cantools.database.can import Database, Message
 
 from dbc import CONTROL_DBC, DRIVE_DBC, SIM_DBC
 from hil.errors import CrcError, DecodeError, EncodeError, ParseError
+from hil.protocol.frame import Frame
 
 # Offsets of the resolved copies. Joint j's per-joint frames sit at template ID + j.
 MAX_JOINTS = 16
@@ -184,40 +184,11 @@ NodeState = IntEnum("NodeState", _value_table(CONTROL_DBC, "NodeStatus", "State"
 _STRUCT = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I",
            (32, True): "i", (64, False): "Q", (64, True): "q"}
 
-# What python-can's Message.__init__ sets (4.x). The builders set these slots on a bare
-# `can.Message.__new__` object, as __init__ would with the frame's id and flags (0.2 us, against
-# 0.7 for the keyword call); `_DIRECT_MESSAGES` (checked once, below) falls back to the constructor
-# if python-can's Message ever stops being exactly these slots.
-_MSG_SLOTS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
-              "is_fd", "is_rx", "bitrate_switch", "error_state_indicator", "data", "dlc")
+def _frame_src(extended: bool, fd: bool, length: int) -> str:
+    """Source lines (indented one level) returning the Frame of payload `_d`, id `_fid`."""
+    return f"    return _Frame(_fid, _d, {extended}, {fd}, {fd}, False, {length})\n"
 
 
-def _message_src(extended: bool, fd: bool, length: int, direct: bool) -> str:
-    """Source lines (indented one level) returning the can.Message of payload `_d`, id `_fid`."""
-    if not direct:
-        return (f"    return _Message(data=_d, check=False, arbitration_id=_fid, is_extended_id={extended}, "
-                f"is_fd={fd}, bitrate_switch={fd})\n")
-    value = {"timestamp": "0.0", "arbitration_id": "_fid", "is_extended_id": str(extended),
-             "is_remote_frame": "False", "is_error_frame": "False", "channel": "None", "is_fd": str(fd),
-             "is_rx": "True", "bitrate_switch": str(fd), "error_state_indicator": "False", "data": "_d",
-             "dlc": str(length)}
-    return "    _m = _new(_Message)\n" + "".join(f"    _m.{a} = {value[a]}\n" for a in _MSG_SLOTS) + "    return _m\n"
-
-
-def _direct_messages() -> bool:
-    """A can.Message made by setting its slots equals one made by its __init__ (every slot, same
-    types, and no instance __dict__ that __init__ might fill)."""
-    if set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} != set(_MSG_SLOTS):
-        return False
-    ns = {"_Message": can.Message, "_new": can.Message.__new__, "_fid": 0x123}
-    for direct in (True, False):
-        exec(f"def m{int(direct)}(_d):\n" + _message_src(False, True, 2, direct), ns)
-    a, b = ns["m1"](bytearray(b"\1\2")), ns["m0"](bytearray(b"\1\2"))
-    return not hasattr(b, "__dict__") and all(
-        type(getattr(a, k)) is type(getattr(b, k)) and getattr(a, k) == getattr(b, k) for k in _MSG_SLOTS)
-
-
-_DIRECT_MESSAGES = _direct_messages()
 _CODE: dict[str, object] = {}  # generated source -> code object: the joints' / axes' copies of a template share it
 
 
@@ -244,7 +215,7 @@ class CompiledLayout:
 
     `encode`, `decode` and `values` work on payloads alone. The codecs build whole frames with
     `builder_src` (values as a dict or positional, with the E2E counter and CRC, returning the
-    can.Message) and check and decode them with `decoder_src`; the source is generated per
+    Frame) and check and decode them with `decoder_src`; the source is generated per
     layout and compiled once per distinct source (`_run`: the joints' copies share it)."""
 
     def __init__(self, msg: Message):
@@ -372,7 +343,7 @@ class CompiledLayout:
     # --------------------------------------------------------------- frame builders
     def builder_src(self, fname: str, form: str, args: tuple[str, ...] = (), e2e: bool = False,
                     params: list[str] | None = None, prelude: str = "") -> tuple[str, dict]:
-        """Source of a function `fname` that builds this message's can.Message, and the globals it
+        """Source of a function `fname` that builds this message's Frame, and the globals it
         needs besides `namespace()`. form "dict": fname(values, counter=0); "pos":
         fname([counter,] *values) with the values of the signals `args`, in that order. Signals
         not given encode as 0; values of other names are ignored. With e2e, the Counter is the counter's low byte and the CRC is computed over the
@@ -423,7 +394,7 @@ class CompiledLayout:
                + f"    try:\n        try:\n{fast}        except (_error, TypeError):\n{slow}"
                f"    except (TypeError, ValueError, OverflowError, _error) as _x:\n"  # inf: OverflowError
                f"        raise _EncodeError(f'{{_name}}: {{_x!r}}') from _x\n"
-               + finish + _message_src(self.is_extended, self.is_fd, L, _DIRECT_MESSAGES))
+               + finish + _frame_src(self.is_extended, self.is_fd, L))
         return src, ns
 
     def decoder_src(self, exact: bool, need: int, e2e: bool) -> str:
@@ -448,7 +419,7 @@ class CompiledLayout:
     def namespace(self) -> dict:
         st = struct.Struct(self.fmt)
         return {**self._consts, "_unpack": st.unpack_from, "_crc": _crc8_raw, "_T": _CRC_T,
-                "_Message": can.Message, "_new": can.Message.__new__, "_EncodeError": EncodeError,
+                "_Frame": Frame, "_EncodeError": EncodeError,
                 "_DecodeError": DecodeError, "_CrcError": CrcError, "_name": self.name, "_fid": self.frame_id}
 
 
@@ -462,7 +433,7 @@ class _Layout:
     fast: CompiledLayout
     id_bytes: bytes  # what the E2E CRC covers ahead of the payload: [data ID +] frame id
     need: int  # payload bytes the signals cover (little-endian): the shortest frame that carries them all
-    frame: dict  # what every frame of it has (can.Message's id and flags): cantools' properties, read once
+    frame: dict  # what every frame of it has (its id and flags): cantools' properties, read once
     crc_init: int = field(init=False, repr=False, compare=False)  # the CRC register after id_bytes
 
     def __post_init__(self):
@@ -533,7 +504,7 @@ class _Codec:
     def message(self, name: str) -> Message:
         return self._by_name[name].msg
 
-    def encode(self, name: str, signals: dict, counter: int = 0) -> can.Message:
+    def encode(self, name: str, signals: dict, counter: int = 0) -> Frame:
         frame = self._enc.get(name)
         if frame is None:
             raise EncodeError(f"no message {name!r} in the resolved DBC")
@@ -630,26 +601,26 @@ class ControlCodec(_Codec):
             for g in range(-(-self.n_joints // size)):
                 self._group_builder(base, g, min(size, self.n_joints - g * size), prefixes)
 
-    # builders: pure, return a can.Message ready to send
-    def acc_ref(self, j: int, acc_ref: float, counter: int, hold: bool = False) -> can.Message:
+    # builders: pure, return a Frame ready to send
+    def acc_ref(self, j: int, acc_ref: float, counter: int, hold: bool = False) -> Frame:
         build = self._acc.get(j)
         if build is None:
             return self.encode(f"AccRef_J{j}", {"AccRef": acc_ref, "Hold": int(hold)}, counter)
         return build(counter, acc_ref, int(hold))
 
-    def torque_ref(self, j: int, tau_ref: float, counter: int, hold: bool = False) -> can.Message:
+    def torque_ref(self, j: int, tau_ref: float, counter: int, hold: bool = False) -> Frame:
         build = self._tau.get(j)
         if build is None:
             return self.encode(f"TorqueRef_J{j}", {"TauRef": tau_ref, "Hold": int(hold)}, counter)
         return build(counter, tau_ref, int(hold))
 
-    def joint_state(self, j: int, counter: int, **signals) -> can.Message:
+    def joint_state(self, j: int, counter: int, **signals) -> Frame:
         build = self._js.get(j)
         if build is None:
             return self.encode(f"JointState_J{j}", signals, counter)
         return build(signals, counter)
 
-    def grouped(self, base: str, counter: int, **per_joint) -> list[can.Message]:
+    def grouped(self, base: str, counter: int, **per_joint) -> list[Frame]:
         """The frames of a grouped message: per_joint maps a signal to one value per joint."""
         size = GROUPED[base]
         n = len(next(iter(per_joint.values())))
@@ -682,7 +653,7 @@ class ControlCodec(_Codec):
         return build
 
     def node_status(self, node: int, role: int, state: int, cycle: int, misses: int,
-                    stale: int, counter: int) -> can.Message:
+                    stale: int, counter: int) -> Frame:
         build = self._ns.get(node)
         if build is None:
             return self.encode(
@@ -732,7 +703,7 @@ class DriveCodec(_Codec):
         head, _, base = m.name.partition("_")
         return base, int(head[len("Axis"):])
 
-    def _axis(self, node: int, base: str, signals: dict | None = None) -> can.Message:
+    def _axis(self, node: int, base: str, signals: dict | None = None) -> Frame:
         return self.encode(f"Axis{node}_{base}", signals or {})
 
     def request_of(self, frame_id: int, data: bytes, is_remote: bool = False) -> _Layout | None:
@@ -745,40 +716,39 @@ class DriveCodec(_Codec):
         return lay
 
     # Master -> drive
-    def set_axis_state(self, node: int, state: int) -> can.Message:
+    def set_axis_state(self, node: int, state: int) -> Frame:
         build = self._state.get(node)
         if build is None:
             return self._axis(node, "Set_Axis_State", {"Axis_Requested_State": state})
         return build(state)
 
-    def set_controller_mode(self, node: int, control_mode: int, input_mode: int) -> can.Message:
+    def set_controller_mode(self, node: int, control_mode: int, input_mode: int) -> Frame:
         build = self._mode.get(node)
         if build is None:
             return self._axis(node, "Set_Controller_Mode",
                               {"Control_Mode": control_mode, "Input_Mode": input_mode})
         return build(control_mode, input_mode)
 
-    def set_input_torque(self, node: int, torque_nm: float) -> can.Message:
+    def set_input_torque(self, node: int, torque_nm: float) -> Frame:
         build = self._torque.get(node)
         if build is None:
             return self._axis(node, "Set_Input_Torque", {"Input_Torque": torque_nm})
         return build(torque_nm)
 
-    def clear_errors(self, node: int) -> can.Message:
+    def clear_errors(self, node: int) -> Frame:
         return self._axis(node, "Clear_Errors", {"Identify": 0})
 
-    def estop(self, node: int) -> can.Message:
+    def estop(self, node: int) -> Frame:
         return self._axis(node, "Estop")
 
-    def request(self, node: int, base: str) -> can.Message:
+    def request(self, node: int, base: str) -> Frame:
         """An RTR request for a drive-to-master message, e.g. "Get_Iq"."""
         m = self.message(f"Axis{node}_{base}")
-        return can.Message(arbitration_id=m.frame_id, is_extended_id=m.is_extended_frame,
-                           is_remote_frame=True, dlc=m.length, check=False)
+        return Frame(m.frame_id, b"", m.is_extended_frame, is_remote_frame=True, dlc=m.length)
 
     # drive -> master
     def heartbeat(self, node: int, axis_error: int, axis_state: int, procedure_result: int = 0,
-                  trajectory_done: int = 0) -> can.Message:
+                  trajectory_done: int = 0) -> Frame:
         build = self._hb.get(node)
         if build is None:
             return self._axis(node, "Heartbeat", {"Axis_Error": axis_error, "Axis_State": axis_state,
@@ -786,14 +756,14 @@ class DriveCodec(_Codec):
                                                   "Trajectory_Done_Flag": trajectory_done})
         return build(axis_error, axis_state, procedure_result, trajectory_done)
 
-    def encoder_estimates(self, node: int, pos_rev: float, vel_rev_s: float) -> can.Message:
+    def encoder_estimates(self, node: int, pos_rev: float, vel_rev_s: float) -> Frame:
         build = self._estimates.get(node)
         if build is None:
             return self._axis(node, "Get_Encoder_Estimates",
                               {"Pos_Estimate": pos_rev, "Vel_Estimate": vel_rev_s})
         return build(pos_rev, vel_rev_s)
 
-    def answer(self, node: int, base: str, signals: dict) -> can.Message:
+    def answer(self, node: int, base: str, signals: dict) -> Frame:
         """Any drive-to-master message from its signals (e.g. `Axis.answer(base)`)."""
         return self._axis(node, base, signals)
 

@@ -6,10 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import can
-
 from hil.protocol.codec import NODE_RECORDER, NodeRole, NodeState
 from hil.protocol.counters import STATUS_PERIOD_S
+from hil.protocol.frame import Frame
 from hil.recorder.writer import MCAPRecorder, run_attachments, run_metadata
 from hil.runtime.spec import BenchSpec
 
@@ -46,7 +45,7 @@ class RecorderCore:
     def next_wakeup(self) -> float:
         return self.t_status + STATUS_PERIOD_S
 
-    def poll(self, now: float) -> list[tuple[str, can.Message]]:
+    def poll(self, now: float) -> list[tuple[str, Frame]]:
         """Its NodeStatus when due. The caller records it as sent: a socket does not receive
         its own frames, and the log holds every frame on the bus (as candump beside it sees)."""
         if now < self.t_status + STATUS_PERIOD_S:

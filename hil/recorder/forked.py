@@ -19,9 +19,8 @@ import signal
 import socket
 from pathlib import Path
 
-import can
-
 from hil.errors import HilError
+from hil.protocol.frame import Frame
 from hil.recorder.core import RecorderCore
 from hil.runtime.spec import BenchSpec
 
@@ -85,7 +84,7 @@ class ForkedRecorder:
         self.stats: dict = {}
         self._finalized = False
 
-    def record(self, bus: str, msg: can.Message) -> None:
+    def record(self, bus: str, msg: Frame) -> None:
         self._items.append((bus, int(msg.timestamp * 1e9), msg.arbitration_id, msg.is_extended_id, msg.is_fd,
                             msg.bitrate_switch, bytes(msg.data)))
         if len(self._items) >= BATCH:

@@ -17,6 +17,7 @@ from hil.logfile.model import RawFrame
 from hil.recorder.writer import MCAPRecorder, frame_of
 from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
+from hil.transport.bus import to_message
 
 BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
@@ -111,7 +112,7 @@ class RecorderNode(Node):
 
     def _progress(self) -> None:
         for bus, msg in self.core.poll(self.clock.now()):
-            self.bus[bus].send(msg)
+            self.bus[bus].send(to_message(msg))
             msg.timestamp = time.time()
             self.rec.record(bus, msg)  # recorded as sent: a socket does not receive its own frames
 

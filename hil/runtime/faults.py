@@ -27,9 +27,8 @@ import random
 import zlib
 from typing import Callable
 
-import can
-
 from hil.logfile.events import BusRejoined, Event, FaultInjected
+from hil.protocol.frame import Frame
 from hil.runtime.spec import BenchSpec
 
 
@@ -53,7 +52,7 @@ class FaultPlan:
             if f.kind in ("drop", "delay", "corrupt"):
                 fid = spec.control.message(f.message).frame_id
                 self.hits.setdefault(fid, []).append([f, f.start_cycle(T), f.count])
-        self.held: list[tuple[int, tuple[str, can.Message]]] = []  # delayed: (release cycle, frame)
+        self.held: list[tuple[int, tuple[str, Frame]]] = []  # delayed: (release cycle, frame)
         self.babble = [(f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)), f.frames_per_cycle)
                        for f in cfg.faults if f.kind == "babble" and f.node == node]
         self.rng = random.Random(cfg.seed * 1_000_003 + zlib.crc32(node.encode()))
@@ -81,8 +80,8 @@ class FaultPlan:
         self.events.append(BusRejoined(self.node, cycle, self.lost_off_bus))
         return self.off_bus(cycle, now)
 
-    def outgoing(self, frames: list[tuple[str, can.Message]], cycle: int,
-                 now: float = 0.0) -> list[tuple[str, can.Message]]:
+    def outgoing(self, frames: list[tuple[str, Frame]], cycle: int,
+                 now: float = 0.0) -> list[tuple[str, Frame]]:
         """What goes on the bus instead of `frames`, sent at the sender's `cycle` at `now`."""
         if frames and self.off_bus(cycle, now):
             self.lost_off_bus += len(frames)
@@ -106,9 +105,7 @@ class FaultPlan:
         for start, end, n in self.babble:
             if start <= cycle < end and cycle != self._babbled:
                 self._babbled = cycle
-                frames = frames + [("control", can.Message(arbitration_id=BABBLE_ID, is_extended_id=False,
-                                                           is_fd=True, bitrate_switch=True, data=BABBLE_DATA,
-                                                           check=False)) for _ in range(n)]
+                frames = frames + [("control", Frame(BABBLE_ID, BABBLE_DATA, is_fd=True, bitrate_switch=True)) for _ in range(n)]
         return frames
 
     def _hit(self, frame_id: int, cycle: int):
@@ -135,13 +132,13 @@ class Faulted:
         object.__setattr__(self, "plan", plan)
         object.__setattr__(self, "_now", now)
 
-    def on_frame(self, bus: str, msg: can.Message) -> None:
+    def on_frame(self, bus: str, msg: Frame) -> None:
         if self.plan.off_bus(self.core.k, self._now()):
             self.plan.lost_off_bus += 1
         else:
             self.core.on_frame(bus, msg)
 
-    def take(self) -> list[tuple[str, can.Message]]:
+    def take(self) -> list[tuple[str, Frame]]:
         core, plan = self.core, self.plan
         frames = plan.outgoing(core.take(), core.k, self._now())
         core.events += plan.events
@@ -155,7 +152,7 @@ class Faulted:
         if name == "send_now" and value is not None:  # each frame at once, through the plan
             core, plan, now, send = self.core, self.plan, self._now, value
 
-            def value(bus: str, msg: can.Message) -> None:
+            def value(bus: str, msg: Frame) -> None:
                 for b, m in plan.outgoing([(bus, msg)], core.k, now()):
                     send(b, m)
         setattr(self.core, name, value)

@@ -22,6 +22,7 @@ from typing import IO, Callable
 import can
 
 from hil.errors import NodeFault
+from hil.transport.bus import to_message
 
 PR_SET_TIMERSLACK = 29
 
@@ -241,7 +242,7 @@ class Node:
     def send_now(core, buses: dict[str, can.BusABC]) -> None:
         """From now on each frame the core makes goes on its bus at once, not at the next
         `flush` (`Outbox.send_now`)."""
-        core.send_now = lambda bus, msg: buses[bus].send(msg)
+        core.send_now = lambda bus, msg: buses[bus].send(to_message(msg))
 
     def flush(self, core, buses: dict[str, can.BusABC]) -> None:
         """Send what the core has still to send, and report its events."""
@@ -250,7 +251,7 @@ class Node:
             self.status.event("fault_injected", kind="kill", target=self.name, cycle=core.k)
             os.kill(os.getpid(), signal.SIGKILL)
         for bus, msg in core.take():
-            buses[bus].send(msg)
+            buses[bus].send(to_message(msg))
         for ev in core.events:
             self.status.event(ev.name, **ev.fields())
         core.events.clear()

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from typing import Callable
 
-import can
-
-from hil.runtime.contract import Frame
+from hil.protocol.frame import Frame
+from hil.runtime.contract import Outgoing
 
 
 class Outbox:
@@ -17,15 +16,15 @@ class Outbox:
     loop's critical path wants. Either way the core never touches a bus."""
 
     def __init__(self) -> None:
-        self.frames: list[Frame] = []
-        self.send_now: Callable[[str, can.Message], None] | None = None
+        self.frames: list[Outgoing] = []
+        self.send_now: Callable[[str, Frame], None] | None = None
 
-    def emit(self, bus: str, msg: can.Message) -> None:
+    def emit(self, bus: str, msg: Frame) -> None:
         if self.send_now is None:
             self.frames.append((bus, msg))
         else:
             self.send_now(bus, msg)
 
-    def take(self) -> list[Frame]:
+    def take(self) -> list[Outgoing]:
         out, self.frames = self.frames, []
         return out

@@ -27,8 +27,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import can
-
 from firmware_sim.odrive import SHUTDOWN_COMMANDS, Bringup, DriveCommand, Heartbeat, Phase, SetInputTorque
 from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from_encoder, motor_torque,
                                 servo_skip, servo_step)
@@ -38,6 +36,7 @@ from hil.logfile.events import AxisRunning, ControlledStop, Event, TorqueDisable
 from hil.protocol.cansimple import command_frame
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState, servo_node
 from hil.protocol.counters import behind, counter, status_due
+from hil.protocol.frame import Frame
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
@@ -100,7 +99,7 @@ class ServoCore(Outbox):
         self.hb: Heartbeat | None = None
         self.hb_fresh = False  # a heartbeat arrived since the last poll
         self.ref: Reference | None = None
-        self.enc: list[can.Message] = []  # encoder frames not acted on yet
+        self.enc: list[Frame] = []  # encoder frames not acted on yet
         self.k = 0
         self.t_enc_prev = 0.0  # receive time of the previous encoder frame
         self.t_wait: float | None = None  # since when the current wait has lasted
@@ -125,7 +124,7 @@ class ServoCore(Outbox):
             self.emit(self.drive_bus, command_frame(self.dc, self.node, cmd))
 
     # ------------------------------------------------------------------- inputs
-    def on_frame(self, bus: str, msg: can.Message) -> None:
+    def on_frame(self, bus: str, msg: Frame) -> None:
         if msg.is_remote_frame:
             return  # someone's RTR request on a drive's ID: no data of the drive's
         fid = msg.arbitration_id
@@ -264,7 +263,7 @@ class ServoCore(Outbox):
             self.t_lost = now
         return now >= self.t_lost + self.loss_timeout
 
-    def _freshest(self) -> can.Message:
+    def _freshest(self) -> Frame:
         """Realtime: only the newest sample is acted on. Older ones (a stall held us up) still
         advance the DOB and the cycle count, so counters stay aligned with samples."""
         *old, enc = self.enc
@@ -281,7 +280,7 @@ class ServoCore(Outbox):
             self.k += 1
         return enc
 
-    def _step(self, enc: can.Message, sig: dict, now: float) -> None:
+    def _step(self, enc: Frame, sig: dict, now: float) -> None:
         k = self.k
         q, q_dot = joint_from_encoder(self.p, sig["Pos_Estimate"], sig["Vel_Estimate"])
         if k == 0:

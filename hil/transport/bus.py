@@ -29,6 +29,15 @@ CAN_FD_MTU = 72
 CAN_MTU = 16
 
 
+def to_message(frame) -> can.Message:
+    """A bench frame (`hil.protocol.frame.Frame`) as python-can sends it: the one place the
+    bench's frames become the transport's type."""
+    return can.Message(timestamp=frame.timestamp, arbitration_id=frame.arbitration_id,
+                       is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
+                       is_fd=frame.is_fd, bitrate_switch=frame.bitrate_switch, dlc=frame.dlc,
+                       data=frame.data, check=False)
+
+
 def udp_group(bus: str) -> str:
     """The udp backend's default group of a bus: sim .9, control .10, drive .11, drive<N> .11 + N,
     control<N> .100 + N."""

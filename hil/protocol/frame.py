@@ -1,0 +1,38 @@
+"""A CAN (FD) frame as the bench handles it: what the codecs build, and what the cores, the
+engines, the fault plan, the wire model and the recorder read.
+
+python-can's `can.Message` is the transport's type, not the bench's: a runner hands a frame
+to its bus as one (`hil.transport.bus.to_message`). A frame a bus receives is python-can's
+Message, which has every attribute a Frame has, under the same names and with the same
+meaning, so a core reads either alike (`tests/test_layering.py` holds both to that) and the
+receive path converts nothing.
+"""
+
+from __future__ import annotations
+
+
+class Frame:
+    __slots__ = ("arbitration_id", "data", "is_extended_id", "is_fd", "bitrate_switch", "is_remote_frame", "dlc",
+                 "timestamp")
+
+    def __init__(self, arbitration_id: int, data: bytearray | bytes = b"", is_extended_id: bool = False,
+                 is_fd: bool = False, bitrate_switch: bool = False, is_remote_frame: bool = False,
+                 dlc: int | None = None, timestamp: float = 0.0):
+        self.arbitration_id = arbitration_id
+        self.data = data  # a bytearray from the codecs: the fault plan may flip a byte of it
+        self.is_extended_id = is_extended_id
+        self.is_fd = is_fd
+        self.bitrate_switch = bitrate_switch
+        self.is_remote_frame = is_remote_frame
+        self.dlc = len(data) if dlc is None else dlc  # the payload's length; an RTR request's asked length
+        self.timestamp = timestamp  # s: its receive time (the runner's or the engine's clock), 0 until then
+
+    def __repr__(self) -> str:
+        flags = "".join(c for c, on in (("x", self.is_extended_id), ("f", self.is_fd), ("b", self.bitrate_switch),
+                                        ("r", self.is_remote_frame)) if on)
+        return f"Frame(0x{self.arbitration_id:X}{' ' + flags if flags else ''} [{self.dlc}] {bytes(self.data).hex()})"
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Frame) and all(getattr(self, a) == getattr(other, a) for a in self.__slots__)
+
+    __hash__ = None  # mutable: its data and timestamp change on the way
