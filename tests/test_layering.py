@@ -11,6 +11,7 @@ import cantools
 import pytest
 
 from dbc import CONTROL_DBC
+from hil.bench.roles import ROLES as ROLE_NAMES
 from hil.protocol import counters
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,13 +22,15 @@ IO_MODULES = {"socket", "time", "os", "subprocess", "threading", "select", "sele
               "multiprocessing", "asyncio", "shutil", "tempfile"}
 
 
-def imported(path: Path) -> set[str]:
+def imported(path: Path, depth: int = 1) -> set[str]:
+    """The modules a file imports, lazily too, cut to their first `depth` names: `can`, or
+    `hil.servo` with depth 2."""
     names = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
+            names |= {".".join(a.name.split(".")[:depth]) for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names.add(".".join(node.module.split(".")[:depth]))
     return names
 
 
@@ -79,16 +82,11 @@ def test_each_kind_of_event_has_its_own_name_and_its_record_is_its_fields():
 
 
 def _hil_imports(path: Path) -> set[str]:
-    """The hil packages a module imports, lazily too: `hil.servo`, `hil.bench`, ..."""
-    out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        mods = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-            [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else []
-        out |= {".".join(m.split(".")[:2]) for m in mods if m.startswith("hil.")}
-    return out
+    """The hil packages a module imports: `hil.servo`, `hil.bench`, ..."""
+    return {m for m in imported(path, depth=2) if m.startswith("hil.")}
 
 
-ROLES = {"hil.servo", "hil.controller", "hil.emulator", "hil.recorder"}
+ROLES = {f"hil.{role}" for role in ROLE_NAMES}  # the role registry's, as packages
 
 
 @pytest.mark.parametrize("rel", sorted(str(p.relative_to(ROOT)) for p in (ROOT / "hil/runtime").glob("*.py")))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from hil.analysis.rta import verdict_line
-from hil.logfile.events import Skipped, Slipped
+from hil.logfile.events import periods_not_run
 
 
 def render_text(r: dict, width: int | None = None) -> str:
@@ -39,11 +39,10 @@ def render_text(r: dict, width: int | None = None) -> str:
         con.print("  (the in-process engine: virtual times, a fixed hop a frame; nothing here was measured)")
     con.print(f"deadline misses {r['timing']['deadline_misses']}   jitter {r['timing']['jitter_ms']:.4f} ms   "
               f"cycle-time violations {r['timing'].get('cycle_time_violations', 0)}")
-    lost = {kind: sum(e.get("count", 0) for e in r.get("events", [])
-                      if e.get("event") == kind.name and e.get("node") == "emulator") for kind in (Skipped, Slipped)}
-    if any(lost.values()):  # periods with no sample at all: no deadline to miss, and yet not run in time
-        con.print(f"  emulator: {lost[Skipped]} periods skipped after stalls (integrated with the held setpoints, "
-                  f"never sampled), {lost[Slipped]} slipped (slower than real time: the schedule moved, the "
+    skipped, slipped = periods_not_run(r.get("events", []))
+    if skipped or slipped:  # periods with no sample at all: no deadline to miss, and yet not run in time
+        con.print(f"  emulator: {skipped} periods skipped after stalls (integrated with the held setpoints, "
+                  f"never sampled), {slipped} slipped (slower than real time: the schedule moved, the "
                   "periods never run)")
     bad = {k: v["cycle_time_violations"] for k, v in r["frames"].get("per_message", {}).items()
            if v.get("cycle_time_violations")}

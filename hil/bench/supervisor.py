@@ -24,7 +24,7 @@ from typing import Callable
 from hil.bench.spawn import NodeProcess, fork_node
 from hil.bench.stops import StopCategory
 from hil.errors import HilError
-from hil.logfile.events import Done
+from hil.logfile.events import Done, periods_not_run
 from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
 from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, BusGroup
@@ -85,11 +85,8 @@ class RunResult:
 
     @property
     def periods_not_run(self) -> tuple[int, int]:
-        """(skipped, slipped): the periods a realtime emulator did not run in time, from its
-        `done` event: integrated after a stall without a sample, or not run at all when it was
-        slower than real time (`hil.logfile.events.Skipped`, `Slipped`). (0, 0) in lockstep."""
-        done = next((e for e in self.events if e.get("event") == Done.name and e.get("node") == "emulator"), {})
-        return int(done.get("skipped", 0)), int(done.get("slipped", 0))
+        """(skipped, slipped) periods of a realtime emulator (`hil.logfile.events.periods_not_run`)."""
+        return periods_not_run(self.events)
 
 
 class Supervisor:

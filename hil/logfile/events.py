@@ -56,7 +56,8 @@ class ControlledStop(Event):
 # -- controller
 @dataclass(frozen=True, slots=True)
 class Resynced(Event):
-    """Realtime: the controller went on at a newer cycle, `missed` cycles never completed."""
+    """Lockstep: the controller took up the cycle every joint reports, `missed` cycles it never
+    heard (it was off the bus, or their frames were lost)."""
     name: ClassVar[str] = "resynced"
     cycle: int
     missed: int
@@ -141,3 +142,15 @@ class BusRejoined(Event):
     node: str
     cycle: int
     lost: int
+
+
+def periods_not_run(records: list[dict]) -> tuple[int, int]:
+    """(skipped, slipped): the periods a realtime emulator did not run in time, from the
+    `/hil/events` records of a run (as the log or the engine holds them): integrated after a
+    stall without a sample (`Skipped`), or not run at all, slower than real time (`Slipped`).
+    (0, 0) in lockstep."""
+    count = {Skipped.name: 0, Slipped.name: 0}
+    for e in records:
+        if e.get("node") == "emulator" and e.get("event") in count:
+            count[e["event"]] += int(e.get("count", 0))
+    return count[Skipped.name], count[Slipped.name]

@@ -31,8 +31,3 @@ class Frame:
         flags = "".join(c for c, on in (("x", self.is_extended_id), ("f", self.is_fd), ("b", self.bitrate_switch),
                                         ("r", self.is_remote_frame)) if on)
         return f"Frame(0x{self.arbitration_id:X}{' ' + flags if flags else ''} [{self.dlc}] {bytes(self.data).hex()})"
-
-    def __eq__(self, other) -> bool:
-        return isinstance(other, Frame) and all(getattr(self, a) == getattr(other, a) for a in self.__slots__)
-
-    __hash__ = None  # mutable: its data and timestamp change on the way

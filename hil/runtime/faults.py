@@ -29,6 +29,7 @@ from typing import Callable
 
 from hil.logfile.events import BusRejoined, Event, FaultInjected
 from hil.protocol.frame import Frame
+from hil.runtime.contract import Outgoing
 from hil.runtime.spec import BenchSpec
 
 
@@ -52,7 +53,7 @@ class FaultPlan:
             if f.kind in ("drop", "delay", "corrupt"):
                 fid = spec.control.message(f.message).frame_id
                 self.hits.setdefault(fid, []).append([f, f.start_cycle(T), f.count])
-        self.held: list[tuple[int, tuple[str, Frame]]] = []  # delayed: (release cycle, frame)
+        self.held: list[tuple[int, Outgoing]] = []  # delayed: (release cycle, frame)
         self.babble = [(f.start_cycle(T), f.start_cycle(T) + max(1, round(f.duration_s / T)), f.frames_per_cycle)
                        for f in cfg.faults if f.kind == "babble" and f.node == node]
         self.rng = random.Random(cfg.seed * 1_000_003 + zlib.crc32(node.encode()))
@@ -80,8 +81,7 @@ class FaultPlan:
         self.events.append(BusRejoined(self.node, cycle, self.lost_off_bus))
         return self.off_bus(cycle, now)
 
-    def outgoing(self, frames: list[tuple[str, Frame]], cycle: int,
-                 now: float = 0.0) -> list[tuple[str, Frame]]:
+    def outgoing(self, frames: list[Outgoing], cycle: int, now: float = 0.0) -> list[Outgoing]:
         """What goes on the bus instead of `frames`, sent at the sender's `cycle` at `now`."""
         if frames and self.off_bus(cycle, now):
             self.lost_off_bus += len(frames)
@@ -105,7 +105,8 @@ class FaultPlan:
         for start, end, n in self.babble:
             if start <= cycle < end and cycle != self._babbled:
                 self._babbled = cycle
-                frames = frames + [("control", Frame(BABBLE_ID, BABBLE_DATA, is_fd=True, bitrate_switch=True)) for _ in range(n)]
+                frames = frames + [("control", Frame(BABBLE_ID, BABBLE_DATA, is_fd=True, bitrate_switch=True))
+                                   for _ in range(n)]
         return frames
 
     def _hit(self, frame_id: int, cycle: int):
@@ -138,7 +139,7 @@ class Faulted:
         else:
             self.core.on_frame(bus, msg)
 
-    def take(self) -> list[tuple[str, Frame]]:
+    def take(self) -> list[Outgoing]:
         core, plan = self.core, self.plan
         frames = plan.outgoing(core.take(), core.k, self._now())
         core.events += plan.events
