@@ -205,6 +205,11 @@ def up(
     (typer.echo if not res.ok else say)(  # a failed run says why, quiet or not
         f"hil: {res.reason}: {res.cycles}/{res.expected_cycles} cycles in {res.wall_s:.1f} s "
         f"({rate:.0f} cycles/s incl. start-up); frames {frames}", err=True)
+    lost = res.stats.get("lost") or {}
+    if lost:  # data the user would miss: said even with -q
+        typer.echo(f"hil: the log misses {sum(lost.values())} frames that were on the bus "
+                   f"({', '.join(f'{bus} {n}' for bus, n in lost.items())}): the recorder fell behind "
+                   "(`hil inspect` counts the kernel drops and the frames unrecorded at its stop)", err=True)
     skipped, slipped = res.periods_not_run
     if skipped or slipped:
         say(f"hil: not real time: the emulator skipped {skipped} and slipped {slipped} of {res.expected_cycles} "

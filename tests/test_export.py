@@ -77,21 +77,41 @@ def read(fmt: str, path: Path, **kw) -> list[can.Message]:
         return list(r)
 
 
-def assert_frames(msgs: list[can.Message], raw, *, fd: bool = True, channel=None) -> None:
+def _key(m: can.Message, fd: bool, channel) -> tuple:
+    return (m.arbitration_id, m.is_extended_id, bytes(m.data), m.dlc,
+            (m.is_fd, m.bitrate_switch) if fd else None, m.channel if channel is not None else None)
+
+
+def _want(bus: str, d: dict, fd: bool, channel) -> tuple:
+    return (d["id"], d["is_extended"], bytes(d["data"]), len(d["data"]),
+            (d["is_fd"], d["is_fd"]) if fd else None,  # BRS on the FD bus
+            channel[bus] if channel is not None else None)
+
+
+def assert_frames(msgs: list[can.Message], raw, *, fd: bool = True, channel=None) -> list:
+    """The frames read back are the MCAP's, in receive-time order. Frames received in the same
+    nanosecond have no order of their own, so each such group is compared as a set. Returns
+    `raw` in the order of `msgs`, for the callers' further checks frame by frame."""
     assert len(msgs) == len(raw)
-    for i, (m, (bus, _t, d)) in enumerate(zip(msgs, raw)):
-        got = (m.arbitration_id, m.is_extended_id, bytes(m.data), m.dlc)
-        want = (d["id"], d["is_extended"], bytes(d["data"]), len(d["data"]))
-        assert got == want, f"frame {i}"
-        if fd:
-            assert (m.is_fd, m.bitrate_switch) == (d["is_fd"], d["is_fd"]), f"frame {i}"  # BRS on the FD bus
-        if channel is not None:
-            assert m.channel == channel[bus], f"frame {i}"
+    out, i = [], 0
+    while i < len(raw):
+        j = i
+        while j < len(raw) and raw[j][1] == raw[i][1]:
+            j += 1
+        group = list(raw[i:j])
+        for k in range(i, j):
+            got = _key(msgs[k], fd, channel)
+            match = [g for g in group if _want(g[0], g[2], fd, channel) == got]
+            assert match, (f"frame {k}", got, [_want(g[0], g[2], fd, channel) for g in group])
+            group.remove(match[0])
+            out.append(match[0])
+        i = j
+    return out
 
 
 def test_candump(exported, raw):
     msgs = read("candump", exported["candump"])
-    assert_frames(msgs, raw, channel=IFACE)
+    raw = assert_frames(msgs, raw, channel=IFACE)
     for m, (_b, t, _d) in zip(msgs, raw):
         assert abs(m.timestamp - t / 1e9) <= US
     lines = exported["candump"].read_text().splitlines()
@@ -114,7 +134,7 @@ def test_candump_accepted_by_can_utils(exported, raw, tmp_path):
                        capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 0, r.stderr
     msgs = read("asc", out)  # log2asc numbers the interfaces in argument order: vcan0 -> 1, vcan1 -> 2, ...
-    assert_frames(msgs, raw, channel=CHAN)
+    raw = assert_frames(msgs, raw, channel=CHAN)
     t0 = raw[0][1]
     for m, (_b, t, _d) in zip(msgs, raw):
         assert abs(m.timestamp - (t - t0) / 1e9) <= 2 * US
@@ -122,7 +142,7 @@ def test_candump_accepted_by_can_utils(exported, raw, tmp_path):
 
 def test_asc(exported, raw):
     msgs = read("asc", exported["asc"])  # relative to the first frame
-    assert_frames(msgs, raw, channel=CHAN)
+    raw = assert_frames(msgs, raw, channel=CHAN)
     t0 = raw[0][1]
     for m, (_b, t, _d) in zip(msgs, raw):
         assert abs(m.timestamp - (t - t0) / 1e9) <= US
@@ -137,14 +157,14 @@ def test_asc(exported, raw):
 
 def test_blf(exported, raw):
     msgs = read("blf", exported["blf"])
-    assert_frames(msgs, raw, channel=CHAN)
+    raw = assert_frames(msgs, raw, channel=CHAN)
     for m, (_b, t, _d) in zip(msgs, raw):
         assert abs(m.timestamp - t / 1e9) <= US
 
 
 def test_csv(exported, raw):
     msgs = read("csv", exported["csv"])
-    assert_frames(msgs, raw, fd=False)
+    raw = assert_frames(msgs, raw, fd=False)
     for m, (_b, t, _d) in zip(msgs, raw):
         assert m.timestamp == t / 1e9  # repr() of the float: exact
     assert not any(m.is_fd for m in msgs)  # the format has no FD column (see the module docstring)

@@ -22,8 +22,7 @@ from hil.transport.bus import to_message
 BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
 RCVBUF = 64 * 1024 * 1024  # per bus: about 14 s of the control bus (832 B a frame queued) if starved
-DRAIN_S = 1.0  # after stop, until the buses are quiet and at most this long (real drives never are)
-BACKLOG_S = 60.0  # or this long while a backlog from the run is still being worked through
+DRAIN_S = 1.0  # after the run's own frames, until the buses are quiet and at most this long (real drives never are)
 COUNT_S = 0.2  # then at most this long counting the frames left unrecorded
 
 
@@ -78,11 +77,11 @@ class RecorderNode(Node):
         self.rec = self.core.rec
         self.rx = BusGroup(self.bus)
 
-    def _poll(self, timeout: float) -> int:
-        """Record what is queued, up to POLL_MAX frames a bus; the largest batch a bus gave
-        (POLL_MAX: that bus has a backlog)."""
+    def _poll(self, timeout: float) -> tuple[int, list[int]]:
+        """Record what is queued, up to POLL_MAX frames a bus: how many frames in all, and the
+        receive time (ns) of the last frame of each full batch (that bus has a backlog)."""
         names, events = self.rx.ready(timeout, () if self.events_in is None else (self.events_in.fileno(),))
-        n = 0
+        n, full = 0, []
         record = self.rec.record_frame
         for name in names:
             # bounded, so a recorder that falls behind still beats its heartbeat; what it
@@ -90,10 +89,12 @@ class RecorderNode(Node):
             frames = queued_frames(self.bus[name], POLL_MAX)
             for frame in frames:
                 record(name, *frame)
-            n = max(n, len(frames))
+            n += len(frames)
+            if len(frames) == POLL_MAX:
+                full.append(frames[-1][0])
         if events:
             self._read_events()
-        return n
+        return n, full
 
     def _read_events(self) -> None:
         """Every event line the supervisor has written so far. Read from the raw pipe, not with
@@ -121,20 +122,23 @@ class RecorderNode(Node):
             # Poll on a timer, never block on the buses: a frame that wakes a sleeping reader
             # makes its sender pay for the wake-up (20-50 us on this VM, in the control loop).
             # Frames wait in the kernel meanwhile, with their kernel timestamps.
-            if self._poll(0.0) < POLL_MAX:  # caught up: let the next batch gather
+            if not self._poll(0.0)[1]:  # caught up: let the next batch gather
                 time.sleep(BATCH_S)
             self._progress()
             if self.status.due():
                 self.status.beat(**self.core.status())
-        # drain what the kernel still holds: until the buses are quiet, and at most DRAIN_S,
-        # since real drives keep streaming after the bench stops; while a bus's poll still
-        # comes back full, a backlog of the run itself, up to BACKLOG_S (a lockstep run's is at
-        # most the flow-control window), reporting meanwhile, so the supervisor waits
-        t0 = self.clock.now()
+        # Drain. The supervisor stops the recorder last, so every frame received before now
+        # is the run's, and a starved recorder (SCHED_IDLE, on a loaded machine) may still
+        # hold a long backlog of them: it records all of them, however long that takes,
+        # reporting meanwhile, so the supervisor waits. It is bounded: the queues hold what
+        # the run sent. Then, until the buses are quiet and at most DRAIN_S, what follows
+        # (real drives keep streaming after the bench stops).
+        stop_ns, t0 = time.time_ns(), self.clock.now()
         quiet, backlog = 0, True
-        while quiet < 3 and self.clock.now() < t0 + (BACKLOG_S if backlog else DRAIN_S):
-            n = self._poll(0.02)
-            quiet, backlog = (quiet + 1 if n == 0 else 0), n >= POLL_MAX
+        while backlog or (quiet < 3 and self.clock.now() < t0 + DRAIN_S):
+            n, full = self._poll(0.02)
+            quiet = quiet + 1 if n == 0 else 0
+            backlog = any(t < stop_ns for t in full)
             self.status.beat(**self.core.status())  # at its stop, and working: the supervisor waits
         # what a lagging recorder could not take in time is counted, never silently lost
         t_end = self.clock.now() + COUNT_S
@@ -150,5 +154,6 @@ class RecorderNode(Node):
             self.core.finalize()
             self.status.event("finalized", path=str(self.path),
                               frames={n: s.frames for n, s in self.rec.stats.items()},
-                              corrupt={n: s.corrupt for n, s in self.rec.stats.items()})
+                              corrupt={n: s.corrupt for n, s in self.rec.stats.items()},
+                              lost={n: s.lost() for n, s in self.rec.stats.items() if s.lost()})
 

@@ -95,6 +95,10 @@ class BusStats:
     kernel_dropped: int = 0
     unrecorded_at_stop: int = 0  # still queued when the final drain ended (a lagging recorder)
 
+    def lost(self) -> int:
+        """Frames on the bus that are not in the log."""
+        return self.kernel_dropped + self.unrecorded_at_stop
+
 
 def frame_of(msg: can.Message) -> RawFrame:
     """A can.Message as `record_frame` takes it; a message without a receive time is stamped now."""

@@ -544,9 +544,10 @@ def test_candump_sees_the_frames_the_mcap_holds(vm):
     own = lambda c: collections.Counter({k: n for k, n in c.items() if k[:2] != ("control", RECORDER_STATUS_ID)})  # noqa: E731
     dump, mcap = own(dump), own(mcap)
     ids_d, ids_m = _per_id(dump), _per_id(mcap)
-    assert ids_d == ids_m, {"only_candump": ids_d - ids_m, "only_mcap": ids_m - ids_d}
-    assert dump == mcap, {"only_candump": list((dump - mcap).items())[:5],
-                          "only_mcap": list((mcap - dump).items())[:5]}
+    why = _stderr_tail(vm)
+    assert ids_d == ids_m, ({"only_candump": ids_d - ids_m, "only_mcap": ids_m - ids_d}, why)
+    assert dump == mcap, ({"only_candump": list((dump - mcap).items())[:5],
+                           "only_mcap": list((mcap - dump).items())[:5]}, why)
     print(f"candump and MCAP agree on {sum(mcap.values())} frames of {len(ids_m)} ids")
 
 
@@ -554,7 +555,12 @@ def test_mcap_holds_the_recorders_own_frames(vm):
     dump, mcap = _candump_vs_mcap(vm)
     key = ("control", hex(RECORDER_STATUS_ID))
     assert _per_id(dump)[key] > 0, "the recorder sent no NodeStatus"
-    assert _per_id(mcap)[key] == _per_id(dump)[key]
+    assert _per_id(mcap)[key] == _per_id(dump)[key], _stderr_tail(vm)
+
+
+def _stderr_tail(vm) -> str:
+    """How `hil up` ended (the recorder's frames and what it lost), for a failure message."""
+    return "\n".join(_step(vm, "up")["run"]["stderr"].splitlines()[-4:])
 
 
 def test_socketcan_bus_counts_kernel_drops(vm):
