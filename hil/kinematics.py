@@ -49,11 +49,12 @@ def load_model(urdf: Path, joint_names: list[str]) -> pin.Model:
     return model
 
 
-def check_robot(cfg) -> None:
-    """Fail early, with the key path, when the URDF, its joints or the tool frame do not fit the config."""
+def check_robot(cfg, model: pin.Model | None = None) -> None:
+    """Fail early, with the key path, when the URDF (or its `model`, already loaded), its joints
+    or the tool frame do not fit the config."""
     from hil.config import urdf_path
 
-    Kinematics(load_model(urdf_path(cfg), [j.name for j in cfg.joints]), cfg.robot.tool_frame)
+    Kinematics(model or load_model(urdf_path(cfg), [j.name for j in cfg.joints]), cfg.robot.tool_frame)
 
 
 class Kinematics:

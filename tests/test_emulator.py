@@ -57,7 +57,7 @@ def fresh_model(cfg) -> pin.Model:
 
 
 def make_plant(cfg, q0=Q0) -> Plant:
-    return Plant(cfg, fresh_model(cfg), np.array(q0, dtype=float))  # Plant edits its model
+    return Plant(cfg, fresh_model(cfg), np.array(q0, dtype=float))
 
 
 def gravity(plant: Plant, q=None) -> np.ndarray:

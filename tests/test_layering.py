@@ -44,6 +44,50 @@ def test_a_core_imports_no_clock_socket_process_or_file_module(rel):
     assert not calls, f"{rel} opens a file"
 
 
+# Run in a fresh interpreter: an audit hook cannot be removed. Import-system reads (modules a
+# core imports on first use) are not the core's I/O and are left out.
+_OPENS_NOTHING = """
+import sys
+from hil import config
+from hil.runtime.spec import BenchSpec
+from hil.controller.core import ControllerCore
+from hil.emulator.core import EmulatorCore
+from hil.servo.core import ServoCore
+
+cfg, _ = config.load(sys.argv[1])
+spec = BenchSpec.build(cfg, {"*": "udp"}, lockstep=True).load()
+seen, on = [], [True]
+
+def hook(event, args):
+    if not on[0]:
+        return
+    if event == "open" and not str(args[0]).endswith((".py", ".pyc", ".so")) or event.startswith(
+            ("socket.", "subprocess.", "os.system", "os.exec", "os.fork", "os.mkdir", "os.remove")):
+        seen.append((event, str(args)[:100]))
+
+sys.addaudithook(hook)
+cores = [EmulatorCore(spec), ControllerCore(spec), *(ServoCore(spec, j) for j in range(cfg.n_joints))]
+for core in cores:
+    core.poll(0.0)
+on[0] = False
+print(seen)
+"""
+
+
+@pytest.mark.parametrize("scenario", ["paper-fig15", "dual-arm12"])
+def test_a_core_built_from_a_loaded_spec_opens_no_file_and_no_socket(scenario):
+    """The cores' sans-I/O at run time (the import rules above hold it for their own code):
+    built from a loaded spec (the DBCs and the URDF read, `BenchSpec.load`) and polled, the
+    emulator, the controller and every servo open no file and no socket, start no process."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _OPENS_NOTHING, scenario], capture_output=True, text=True,
+                       timeout=300, check=False, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
+
+
 def test_counter_arithmetic():
     assert counters.counter(257) == 1 and counters.ahead(2, 255) == 3
     assert counters.behind(254, 1) and counters.behind(0, 127) and not counters.behind(0, 128)

@@ -36,10 +36,10 @@ def plan(cfg: Config, *, engine: str = "processes", bus_specs: dict[str, str] | 
                        "timing its frames: give it --engine inproc, without --lockstep")
     if engine == "inproc" and bus_specs:
         raise HilError("--engine inproc hands frames from core to core in memory, on no bus: it takes no --bus")
-    check_robot(cfg)
     spec = BenchSpec.build(cfg, bus_specs or {}, lockstep=(lockstep or engine == "inproc") and not wire,
                            torque_enabled=torque_enabled, rt=rt, sim=emulator,
                            data_id=new_data_id() if data_id is None else data_id)
+    check_robot(cfg, spec.load().robot)  # the DBCs and the URDF read once, before any node is forked
     from hil.analysis.rta import REMEDIES, plan_verdict
 
     spec.bus_verdict = plan_verdict(spec)

@@ -19,10 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil import config as config_mod
 from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.errors import DecodeError, NodeFault
-from hil.kinematics import Kinematics, load_model
+from hil.kinematics import Kinematics
 from hil.logfile.events import Event, Resynced, Singularity, SingularityCleared
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
 from hil.protocol.counters import STATUS_PERIOD_S, ahead, behind, counter, status_due
@@ -41,8 +40,7 @@ class ControllerCore(Outbox):
         cfg, cc = self.cfg, spec.control
         self.cc = cc
         self.n = cfg.n_joints
-        model = load_model(config_mod.urdf_path(cfg), [j.name for j in cfg.joints])
-        self.law = Controller(cfg, Kinematics(model, cfg.robot.tool_frame))  # offline IK happens here
+        self.law = Controller(cfg, Kinematics(spec.robot, cfg.robot.tool_frame))  # offline IK happens here
         self.s = ControllerState()
         self.js_ids = {cc.message(f"JointState_J{j}").frame_id: j for j in range(self.n)}
         self.bus_of = [spec.control_bus(j) for j in range(self.n)]  # each joint's control bus

@@ -32,11 +32,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil import config as config_mod
 from hil.emulator.axis import Axis, AxisConfig
 from hil.emulator.plant import Plant, Sample
 from hil.errors import DecodeError, NodeFault
-from hil.kinematics import load_model
 from hil.logfile.events import AxisStateChanged, Done, Event, FaultInjected, Skipped, Slipped, StreamingUnarmed
 from hil.protocol.cansimple import command_of
 from hil.protocol.codec import CAN_CLASSIC_MAX, NODE_RECORDER
@@ -59,10 +57,9 @@ class EmulatorCore(Outbox):
         cfg, dc = self.cfg, spec.drive
         self.dc, self.cc = dc, spec.control
         self.free_run = free_run
-        model = load_model(config_mod.urdf_path(cfg), [j.name for j in cfg.joints])
         tr = cfg.trajectory
         q0 = np.asarray(tr.points[0] if tr.kind == "joint_ptp" else tr.start_q, dtype=float)
-        self.plant = Plant(cfg, model, q0)
+        self.plant = Plant(cfg, spec.robot, q0)
         dr = cfg.emulator.drive
         self.axes = [Axis(j.node_id, AxisConfig(
             control_period_s=cfg.period_s, vel_limit=dr.vel_limit, torque_constant=dr.torque_constant,

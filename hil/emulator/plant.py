@@ -47,6 +47,7 @@ class Plant:
     v: np.ndarray = field(init=False)
 
     def __post_init__(self):
+        self.model = pin.Model(self.model)  # its own copy: the true plant's armature, gravity and payload
         cfg, m = self.cfg, self.model
         js = cfg.joints
         self.n = len(js)

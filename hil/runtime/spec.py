@@ -1,5 +1,6 @@
 """The description of one bench run that every node shares: the config, the resolved
-buses, the mode, and the codecs built from the resolved DBCs."""
+buses, the mode, the codecs built from the resolved DBCs, and the robot's model built from
+its URDF. `load()` reads both files at once, so a core built from the spec opens none."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from hil.protocol import codec
 from hil.transport import bus as busmod
 
 if TYPE_CHECKING:
+    import pinocchio as pin
+
     from hil.analysis.rta import PlanVerdict
 
 SEND_ONLY_ID = 0x7FF  # the filter of a send-only handle: an ID no bench node sends
@@ -113,6 +116,24 @@ class BenchSpec:
                    for b in self.control_buses},
                 **{b: codec.DriveCodec(self.drive_db(b)) for b in self.drive_buses},
                 **({SIM_BUS: self.sim_codec} if SIM_BUS in self.buses else {})}
+
+    @cached_property
+    def robot(self) -> "pin.Model":
+        """The robot's Pinocchio model from the config's URDF, checked against its joints. Shared:
+        a core that changes its model (the plant's armature and payload) takes a copy."""
+        from hil.config import urdf_path
+        from hil.kinematics import load_model  # Pinocchio: imported where a robot is modelled
+
+        return load_model(urdf_path(self.cfg), [j.name for j in self.cfg.joints])
+
+    def load(self) -> "BenchSpec":
+        """Read now what the cores would read on first use: every DBC (the codecs) and the URDF
+        (the robot). A core built from a loaded spec opens no file (tests/test_layering.py), and
+        nodes forked after it start with both parsed."""
+        _ = self.control, self.drive, self.codecs, self.robot
+        if self.sim:
+            _ = self.sim_codec
+        return self
 
     def probe(self, emulator: bool = True) -> None:
         """Open and close every bus once (creating vcanN where needed), so a bus that cannot
