@@ -34,6 +34,7 @@ from lockstep import bench_run  # the multi-process lockstep rate, as lockstep.p
 from hil import config
 from hil.bench.inproc import InprocEngine
 from hil.recorder.core import RecorderCore
+from hil.recorder.writer import open_log
 from hil.runtime.spec import BenchSpec
 
 
@@ -107,7 +108,7 @@ def breakdown(scenario: str, duration: float, out: Path) -> dict:
         v for k, v in out_us.items() if k != "emulator: plant step") - out_us["emulator: plant step"], 1)
     out_us["total"] = round(1e6 * total / n, 1)
     # the recorder process's load, apart: the same frames written again, here
-    rec = RecorderCore(eng.spec, out / f"{scenario}-rewrite.mcap")
+    rec = RecorderCore(eng.spec, open_log(eng.spec, out / f"{scenario}-rewrite.mcap"))
     t = clock()
     for bus, msg in handed:
         rec.rec.record(bus, msg)

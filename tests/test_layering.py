@@ -15,7 +15,7 @@ from hil.bench.roles import ROLES as ROLE_NAMES
 from hil.protocol import counters
 
 ROOT = Path(__file__).resolve().parents[1]
-SANS_IO = ["hil/servo/core.py", "hil/controller/core.py", "hil/emulator/core.py", *sorted(
+SANS_IO = ["hil/servo/core.py", "hil/controller/core.py", "hil/emulator/core.py", "hil/recorder/core.py", *sorted(
     str(p.relative_to(ROOT)) for p in (ROOT / "firmware_sim").glob("*.py")), "hil/protocol/counters.py",
     "hil/protocol/codec.py", "hil/protocol/cansimple.py", "hil/logfile/events.py"]
 IO_MODULES = {"socket", "time", "os", "subprocess", "threading", "select", "selectors", "signal",
@@ -48,14 +48,19 @@ def test_a_core_imports_no_clock_socket_process_or_file_module(rel):
 # core imports on first use) are not the core's I/O and are left out.
 _OPENS_NOTHING = """
 import sys
+from pathlib import Path
+
 from hil import config
 from hil.runtime.spec import BenchSpec
 from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
+from hil.recorder.core import RecorderCore
+from hil.recorder.writer import open_log
 from hil.servo.core import ServoCore
 
 cfg, _ = config.load(sys.argv[1])
 spec = BenchSpec.build(cfg, {"*": "udp"}, lockstep=True).load()
+log = open_log(spec, Path(sys.argv[2]))  # the recorder's runner opens its log
 seen, on = [], [True]
 
 def hook(event, args):
@@ -69,21 +74,27 @@ sys.addaudithook(hook)
 cores = [EmulatorCore(spec), ControllerCore(spec), *(ServoCore(spec, j) for j in range(cfg.n_joints))]
 for core in cores:
     core.poll(0.0)
+recorder = RecorderCore(spec, log)
+recorder.on_event("probe", {"node": "test"})
+for bus, frame in recorder.poll(0.0):
+    log.record(bus, frame)
 on[0] = False
+recorder.finalize()
 print(seen)
 """
 
 
 @pytest.mark.parametrize("scenario", ["paper-fig15", "dual-arm12"])
-def test_a_core_built_from_a_loaded_spec_opens_no_file_and_no_socket(scenario):
+def test_a_core_built_from_a_loaded_spec_opens_no_file_and_no_socket(scenario, tmp_path):
     """The cores' sans-I/O at run time (the import rules above hold it for their own code):
     built from a loaded spec (the DBCs and the URDF read, `BenchSpec.load`) and polled, the
-    emulator, the controller and every servo open no file and no socket, start no process."""
+    emulator, the controller and every servo open no file and no socket, start no process;
+    nor does the recorder's, given the log its runner opened."""
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-c", _OPENS_NOTHING, scenario], capture_output=True, text=True,
-                       timeout=300, check=False, cwd=ROOT)
+    r = subprocess.run([sys.executable, "-c", _OPENS_NOTHING, scenario, str(tmp_path / "run.mcap")],
+                       capture_output=True, text=True, timeout=300, check=False, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]", r.stdout
 

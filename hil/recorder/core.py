@@ -1,27 +1,28 @@
-"""The recorder as a node on the bus, sans I/O: frames and events in, the MCAP file and its
-NodeStatus out. The NodeStatus carries the last SimTick cycle written, which the
-multi-process emulator uses for lockstep flow control (`hil.emulator.core`)."""
+"""The recorder as a node on the bus, sans I/O: frames and events in, the log's records and
+its NodeStatus out. It writes only through the `MCAPRecorder` its runner opened for it
+(`hil.recorder.writer.open_log`), as the other cores send only through their runner. The
+NodeStatus carries the last SimTick cycle written, which the multi-process emulator uses for
+lockstep flow control (`hil.emulator.core`)."""
 
 from __future__ import annotations
 
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.protocol.codec import NODE_RECORDER, NodeRole, NodeState
 from hil.protocol.counters import STATUS_PERIOD_S
 from hil.protocol.frame import Frame
-from hil.recorder.writer import MCAPRecorder, run_attachments, run_metadata
 from hil.runtime.spec import BenchSpec
+
+if TYPE_CHECKING:
+    from hil.recorder.writer import MCAPRecorder
 
 
 class RecorderCore:
     name = "recorder"
 
-    def __init__(self, spec: BenchSpec, path: Path, metadata: dict | None = None):
-        self.spec = spec
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = MCAPRecorder(path, spec.codecs,
-                                run_metadata(spec, metadata), run_attachments(spec))
-        self.rec.event("start", node="recorder", message=str(path))
+    def __init__(self, spec: BenchSpec, rec: MCAPRecorder):
+        self.spec, self.rec = spec, rec
+        self.rec.event("start", node="recorder", message=str(rec.path))
         self.stop_fields: dict = {}
         self.stop_at_ns: int | None = None
         self.t_status = -float("inf")

@@ -22,6 +22,7 @@ from pathlib import Path
 from hil.errors import HilError
 from hil.protocol.frame import Frame
 from hil.recorder.core import RecorderCore
+from hil.recorder.writer import open_log
 from hil.runtime.spec import BenchSpec
 
 BATCH = 512  # frames and events a pipe message: pickling per batch is ~0.2 us a frame
@@ -37,7 +38,7 @@ _EVENT = ""  # the bus name of an event item
 def _serve(conn, engine_end, spec: BenchSpec, path: Path, metadata: dict) -> None:
     engine_end.close()  # the engine's end, forked along: else its death would never read as EOF
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the engine decides when the file ends
-    core = RecorderCore(spec, path, metadata)
+    core = RecorderCore(spec, open_log(spec, path, metadata))
     rec, record = core.rec, core.rec.record_frame
     status_at = core.next_wakeup()
     try:

@@ -14,7 +14,7 @@ import can
 
 from hil.recorder.core import RecorderCore
 from hil.logfile.model import RawFrame
-from hil.recorder.writer import MCAPRecorder, frame_of
+from hil.recorder.writer import MCAPRecorder, frame_of, open_log
 from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
 from hil.transport.bus import to_message
@@ -73,7 +73,7 @@ class RecorderNode(Node):
         # machine the recorder can fall seconds behind before it catches up
         self.bus = {name: self.spec.open(name, rcvbuf=RCVBUF) for name in self.spec.buses}
         self._buses += list(self.bus.values())
-        self.core = RecorderCore(self.spec, self.path)
+        self.core = RecorderCore(self.spec, open_log(self.spec, self.path))
         self.rec = self.core.rec
         self.rx = BusGroup(self.bus)
 

@@ -227,6 +227,12 @@ class MCAPRecorder:
         self._w.close()
 
 
+def open_log(spec: BenchSpec, path: Path, metadata: dict | None = None) -> MCAPRecorder:
+    """A new log at `path` (its directory made), with the run's metadata and attachments."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return MCAPRecorder(path, spec.codecs, run_metadata(spec, metadata), run_attachments(spec))
+
+
 def run_metadata(spec: BenchSpec, extra: dict | None = None) -> dict[str, str]:
     import cantools
     import mcap
