@@ -9,7 +9,7 @@ import os
 from hil import config
 from hil.analysis import load
 from hil.runtime.spec import BenchSpec
-from hil.recorder.node import RecorderNode
+from hil.recorder.node import POLL_MAX, RecorderNode
 from hil.runtime.lifecycle import Status, StopFlag
 
 
@@ -38,77 +38,57 @@ def test_every_event_written_at_once_is_recorded(tmp_path):
     assert [n for n in names if n.startswith("ev")] == [f"ev{i}" for i in range(5)]
 
 
-def _recorder(spec, path, stream):
-    return RecorderNode(spec, path, status=Status("recorder", stream=stream), stop=StopFlag(install=False))
-
-
-def _finalized(stream: io.StringIO) -> dict:
-    lines = [json.loads(ln) for ln in stream.getvalue().splitlines() if ln.startswith("{")]
-    return next(ln for ln in lines if ln.get("event") == "finalized")
-
-
-def _status_frames(spec, n: int, t0: int = 0) -> list:
+def _status_frames(spec, n: int) -> list:
     from hil.protocol.codec import NodeRole, NodeState, servo_node
     from hil.transport.bus import to_message
 
-    return [to_message(spec.control.node_status(servo_node(0), NodeRole.SERVO, NodeState.RUN, t0 + i, 0, 0, i))
+    return [to_message(spec.control.node_status(servo_node(0), NodeRole.SERVO, NodeState.RUN, i, 0, 0, i))
             for i in range(n)]
 
 
-def test_a_starved_recorder_records_the_whole_run_at_its_stop(tmp_path, monkeypatch):
-    """A recorder that got no CPU during the run (SCHED_IDLE on a loaded machine) finds the
-    run's frames still queued at its stop: it records every one, however long it takes (here
-    with no time at all for the drain after them), and loses none."""
+def _stop_with_a_backlog(path, monkeypatch, n: int, *, stopped_before_they_came: bool = False) -> dict:
+    """`n` frames queued on the control bus when the recorder stops, with no time for the
+    drain after the run's frames (DRAIN_S = 0): its `finalized` event."""
     import hil.recorder.node as node_mod
 
     monkeypatch.setattr(node_mod, "DRAIN_S", 0.0)
     cfg, _ = config.load("paper-fig15")
     spec = BenchSpec.build(cfg, {"*": "udp"})
     stream = io.StringIO()
-    node = _recorder(spec, tmp_path / "run.mcap", stream)
+    node = RecorderNode(spec, path, status=Status("recorder", stream=stream), stop=StopFlag(install=False))
     tx = spec.open("control")
-    n = 5 * node_mod.POLL_MAX + 7
     try:
         node.configure()
         for msg in _status_frames(spec, n):
             tx.send(msg)
         node.stop.set()
-        node.run()
-        node.deactivate()
-    finally:
-        tx.shutdown()
-        node.shutdown()
-    fin = _finalized(stream)
-    assert fin["frames"]["control"] == n and "control" not in fin["lost"], fin
-    log = load(tmp_path / "run.mcap")
-    assert len(log.buses["control"][0x700 + 1].t) == n
-
-
-def test_frames_after_the_runs_are_counted_as_lost(tmp_path, monkeypatch):
-    """Frames received after the recorder's stop (real drives stream on) get the drain's
-    DRAIN_S, here none: what is still queued then is counted, never silently missing (the
-    finalized event says it; `hil up` prints it)."""
-    import hil.recorder.node as node_mod
-
-    monkeypatch.setattr(node_mod, "DRAIN_S", 0.0)
-    cfg, _ = config.load("paper-fig15")
-    spec = BenchSpec.build(cfg, {"*": "udp"})
-    stream = io.StringIO()
-    node = _recorder(spec, tmp_path / "run.mcap", stream)
-    tx = spec.open("control")
-    n = 3 * node_mod.POLL_MAX
-    try:
-        node.configure()
-        for msg in _status_frames(spec, n):
-            tx.send(msg)
-        node.stop.set()
-        with monkeypatch.context() as m:  # the recorder stops before these frames came
-            m.setattr(node_mod.time, "time_ns", lambda: 1)
+        with monkeypatch.context() as m:
+            if stopped_before_they_came:  # the frames' receive times are after the stop's
+                m.setattr(node_mod.time, "time_ns", lambda: 1)
             node.run()
         node.deactivate()
     finally:
         tx.shutdown()
         node.shutdown()
-    fin = _finalized(stream)
-    assert fin["frames"]["control"] == node_mod.POLL_MAX, fin  # one poll: the run's backlog, if any
-    assert fin["lost"] == {"control": n - node_mod.POLL_MAX}, fin
+    lines = [json.loads(ln) for ln in stream.getvalue().splitlines() if ln.startswith("{")]
+    return next(ln for ln in lines if ln.get("event") == "finalized")
+
+
+def test_a_starved_recorder_records_the_whole_run_at_its_stop(tmp_path, monkeypatch):
+    """A recorder that got no CPU during the run (SCHED_IDLE on a loaded machine) finds the
+    run's frames still queued at its stop: it records every one, however long it takes, and
+    loses none."""
+    n = 5 * POLL_MAX + 7
+    fin = _stop_with_a_backlog(tmp_path / "run.mcap", monkeypatch, n)
+    assert fin["frames"]["control"] == n and "control" not in fin["lost"], fin
+    assert len(load(tmp_path / "run.mcap").buses["control"][0x700 + 1].t) == n
+
+
+def test_frames_after_the_runs_are_counted_as_lost(tmp_path, monkeypatch):
+    """Frames received after the recorder's stop (real drives stream on) get DRAIN_S, here
+    none: what is still queued then is counted, never silently missing (the finalized event
+    says it; `hil up` prints it)."""
+    n = 3 * POLL_MAX
+    fin = _stop_with_a_backlog(tmp_path / "run.mcap", monkeypatch, n, stopped_before_they_came=True)
+    assert fin["frames"]["control"] == POLL_MAX, fin  # one poll, then no time left
+    assert fin["lost"] == {"control": n - POLL_MAX}, fin
