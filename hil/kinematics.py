@@ -54,7 +54,9 @@ def check_robot(cfg, model: pin.Model | None = None) -> None:
     or the tool frame do not fit the config."""
     from hil.config import urdf_path
 
-    Kinematics(model or load_model(urdf_path(cfg), [j.name for j in cfg.joints]), cfg.robot.tool_frame)
+    if model is None:
+        model = load_model(urdf_path(cfg), [j.name for j in cfg.joints])
+    Kinematics(model, cfg.robot.tool_frame)
 
 
 class Kinematics:

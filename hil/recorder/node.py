@@ -24,6 +24,7 @@ POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within
 RCVBUF = 64 * 1024 * 1024  # per bus: about 14 s of the control bus (832 B a frame queued) if starved
 DRAIN_S = 1.0  # after the run's own frames, until the buses are quiet and at most this long (real drives never are)
 COUNT_S = 0.2  # then at most this long counting the frames left unrecorded
+BACKLOG_MAX_S = 600.0  # the run's backlog, at most: for an interface whose receive times are on its own clock
 
 
 def queued_frames(bus: can.BusABC, limit: int) -> list[RawFrame]:
@@ -131,14 +132,15 @@ class RecorderNode(Node):
         # is the run's, and a starved recorder (SCHED_IDLE, on a loaded machine) may still
         # hold a long backlog of them: it records all of them, however long that takes,
         # reporting meanwhile, so the supervisor waits. It is bounded: the queues hold what
-        # the run sent. Then, until the buses are quiet and at most DRAIN_S, what follows
-        # (real drives keep streaming after the bench stops).
+        # the run sent (and BACKLOG_MAX_S where an interface stamps on its own clock). Then,
+        # until the buses are quiet and at most DRAIN_S, what follows (real drives keep
+        # streaming after the bench stops).
         stop_ns, t0 = time.time_ns(), self.clock.now()
         quiet, backlog = 0, True
         while backlog or (quiet < 3 and self.clock.now() < t0 + DRAIN_S):
             n, full = self._poll(0.02)
             quiet = quiet + 1 if n == 0 else 0
-            backlog = any(t < stop_ns for t in full)
+            backlog = any(t < stop_ns for t in full) and self.clock.now() < t0 + BACKLOG_MAX_S
             self.status.beat(**self.core.status())  # at its stop, and working: the supervisor waits
         # what a lagging recorder could not take in time is counted, never silently lost
         t_end = self.clock.now() + COUNT_S
