@@ -41,7 +41,7 @@ N_JOINTS = 3
 ENC, TORQUE = 0x09, 0x0E
 ACC, JS, MON, TRUTH, TICK = 0x100, 0x120, 0x140, 0x1FFF0000, 0x1FFF0100  # TRUTH, TICK: on the sim channel
 RECORDER_STATUS = 0x7F0  # an id nobody sends in the bare chain: the kernel filter drops every frame
-SEND_ONLY = 0x7FF  # a send-only handle's filter, as the bench's (`hil.runtime.spec.SEND_ONLY_ID`)
+SEND_ONLY = 0x7FF  # a send-only handle's filter, as the bench's (`hil.transport.bus.SEND_ONLY_ID`)
 SIM = "sim"  # the sim channel (`hil.logfile.SIM_BUS`): SimTruth, SimTick
 BARE_GROUP, BARE_PORT = 60, 43160  # bus i of the bare chain: 239.74.163.(60 + i), port 43160 + i (no bench's)
 
@@ -134,7 +134,7 @@ def _bare_emulator(cycles, ready, go, result, rt):
     drives = _drives_of_emulator()
     rx = BusGroup(drives)
     _bus("control", [RECORDER_STATUS])
-    sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_tx`
+    sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_send_only`
     ready.release()
     go.wait()
     t0 = time.perf_counter()

@@ -243,7 +243,7 @@ def _rt_emulator(cycles, busy, ready, go, out, rt, record_to=None):
     drives = _drives_of_emulator()
     rx = BusGroup(drives)
     _bus("control", [RECORDER_STATUS])  # the bench's emulator hears only the recorder there
-    sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_tx`
+    sim = _bus(SIM, [SEND_ONLY], rcvbuf=1 << 16)  # sent, never received, as the bench's `open_send_only`
     recorder = _Recording() if record_to else None
     clock = Clock()
     ready.release()

@@ -17,6 +17,7 @@ import pytest
 from firmware_sim.servo import ServoParams, joint_from_encoder, motor_torque
 from hil import config
 from hil.runtime.spec import BenchSpec
+from hil.transport.bus import open_for
 from firmware_sim.odrive import AxisError, AxisState, ControlMode
 from hil.emulator.axis import Axis
 from hil.emulator.plant import Plant
@@ -345,7 +346,7 @@ def test_realtime_emulator_skips_the_cycles_a_stall_took_and_logs_them():
     # two sleeps a cycle (to the deadline, to mid-period): sleep 12 is cycle 5's second
     node = EmulatorNode(spec, status=Status("emulator", stream=status), clock=SteppedClock(12, 3.2 * cfg.period_s),
                         stop=StopAfterRun(lambda: node.cycle >= cfg.cycles))
-    sim, drive = spec.open("sim"), spec.open("drive")
+    sim, drive = open_for(spec.buses["sim"]), open_for(spec.buses["drive"])
     try:
         node.configure()
         node.run()

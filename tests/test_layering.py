@@ -166,6 +166,16 @@ def test_python_can_is_the_transports_type_not_the_cores(rel):
     assert "can" not in imported(ROOT / rel), f"{rel} imports python-can: its frames are hil.protocol.frame.Frame"
 
 
+def test_the_spec_describes_the_buses_and_opens_none():
+    """A core gets the run described, not the means to open buses: `BenchSpec` takes only the
+    resolved addresses from the transport; the runners open (`hil.transport.bus.open_for`)."""
+    path = ROOT / "hil/runtime/spec.py"
+    used = {n.attr for n in ast.walk(ast.parse(path.read_text()))
+            if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id == "busmod"}
+    assert used <= {"resolve", "ResolvedBus"}, used
+    assert "can" not in imported(path)
+
+
 def test_a_received_message_reads_as_a_frame_and_a_frame_is_sent_as_one():
     import can
 

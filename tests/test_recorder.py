@@ -8,9 +8,10 @@ import os
 
 from hil import config
 from hil.analysis import load
-from hil.runtime.spec import BenchSpec
 from hil.recorder.node import POLL_MAX, RecorderNode
 from hil.runtime.lifecycle import Status, StopFlag
+from hil.runtime.spec import BenchSpec
+from hil.transport.bus import open_for
 
 
 def test_every_event_written_at_once_is_recorded(tmp_path):
@@ -56,7 +57,7 @@ def _stop_with_a_backlog(path, monkeypatch, n: int, *, stopped_before_they_came:
     spec = BenchSpec.build(cfg, {"*": "udp"})
     stream = io.StringIO()
     node = RecorderNode(spec, path, status=Status("recorder", stream=stream), stop=StopFlag(install=False))
-    tx = spec.open("control")
+    tx = open_for(spec.buses["control"])
     try:
         node.configure()
         for msg in _status_frames(spec, n):

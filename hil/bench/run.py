@@ -9,8 +9,10 @@ from typing import Callable
 
 from hil.bench.supervisor import RunResult
 from hil.config import Config
-from hil.errors import HilError
+from hil.errors import BusError, HilError
+from hil.protocol import codec
 from hil.runtime.spec import BenchSpec
+from hil.transport import bus as busmod
 
 ENGINES = ("processes", "inproc")
 
@@ -47,8 +49,43 @@ def plan(cfg: Config, *, engine: str = "processes", bus_specs: dict[str, str] | 
         raise HilError(f"the bus plan cannot meet its deadlines: {'; '.join(spec.bus_verdict.late)}. "
                        f"Remedies: {REMEDIES}; --force runs it anyway")
     if engine == "processes":
-        spec.probe(emulator=emulator)  # a bus in use is refused; real drives are expected to talk on theirs
+        probe(spec, emulator)  # a bus in use is refused; real drives are expected to talk on theirs
     return spec
+
+
+def probe(spec: BenchSpec, emulator: bool = True) -> None:
+    """Open and close every bus once (creating vcanN where needed), so a bus that cannot
+    be opened fails `hil up` with one line before any process starts. Every bus is claimed
+    for this process (`busmod.claim`: a second `hil up` on the same bus is refused), and must
+    be quiet for `busmod.LISTEN_S` (a frame there is someone else's). Without our emulator
+    (`emulator=False`) the drives are expected to talk: the drive buses are not listened to,
+    and on the control bus what an emulator sends (its NodeStatus) is allowed. The sim channel
+    is a bus of the run only with our emulator."""
+    listen = list(spec.buses) if emulator else spec.control_buses
+    allow = {} if emulator else {"control": {spec.control.message(f"NodeStatus_{codec.NODE_EMULATOR}").frame_id}}
+    errors, opened = [], {}
+    for name, rb in spec.buses.items():  # claimed in one fixed order: of two benches, one wins
+        try:
+            busmod.claim(rb)
+        except BusError as err:
+            errors.append(str(err))
+            for other in spec.buses.values():  # holding none, it can block no one
+                busmod.release(other)
+            break
+    for name in spec.buses if not errors else ():  # every bus, so one message names every fix
+        try:
+            opened[name] = busmod.open_for(spec.buses[name])
+        except BusError as err:
+            errors.append(str(err))
+    try:
+        if not errors:
+            heard = busmod.listen({n: b for n, b in opened.items() if n in listen}, allow=allow)
+            errors += [busmod.heard_message(spec.buses[n], msg) for n, msg in heard.items()]
+    finally:
+        for b in opened.values():
+            b.shutdown()
+    if errors:
+        raise BusError("; ".join(errors))
 
 
 def run_bench(spec: BenchSpec, path: Path, *, engine: str = "processes",

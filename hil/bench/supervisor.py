@@ -29,7 +29,7 @@ from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
 from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, BusGroup
 from hil.runtime.spec import BenchSpec
-from hil.transport.bus import to_message
+from hil.transport.bus import open_for, open_send_only, to_message
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
 RECORDER_GRACE_S = 5.0  # the recorder drains and finalizes: this long, and longer while it still reports
@@ -285,7 +285,7 @@ class Supervisor:
         """--no-emulator: every configured drive must heartbeat on its drive bus in time."""
         dc, joints = self.spec.drive, self.spec.cfg.joints
         want = {(j.drive_bus, dc.message(f"Axis{j.node_id}_Heartbeat").frame_id): j.node_id for j in joints}
-        buses = {b: self.spec.open(b, [i for (on, i) in want if on == b]) for b in dict.fromkeys(j.drive_bus for j in joints)}
+        buses = {b: open_for(self.spec.buses[b], [i for (on, i) in want if on == b]) for b in dict.fromkeys(j.drive_bus for j in joints)}
         rx, seen = BusGroup(buses), set()
         deadline = time.monotonic() + self.spec.cfg.runtime.drive_timeout_s
         try:
@@ -323,7 +323,7 @@ class Supervisor:
         try:
             # sends only (Estop to a dead servo's axis), so its receive queue stays small; the
             # frames are built now, so that a fault costs a send and no DBC resolution
-            self.drive_tx = {b: self.spec.open_tx(b) for b in self.spec.drive_buses}
+            self.drive_tx = {b: open_send_only(self.spec.buses[b]) for b in self.spec.drive_buses}
             self.estop_frames = {j.node_id: to_message(self.spec.drive.estop(j.node_id)) for j in cfg.joints}
             order = [("recorder", "recorder", None)]
             if self.emulator:

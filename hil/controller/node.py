@@ -6,6 +6,7 @@ from __future__ import annotations
 from hil.controller.core import ControllerCore
 from hil.runtime.lifecycle import BusGroup, Node, is_fresh
 from hil.runtime.spec import BenchSpec
+from hil.transport.bus import open_for
 
 POLL_S = 0.01  # a stop signal is seen within this
 
@@ -19,7 +20,7 @@ class ControllerNode(Node):
 
     def configure(self) -> None:
         self.core = self.with_faults(ControllerCore(self.spec), self.spec)
-        self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
+        self.bus = {name: open_for(self.spec.buses[name], ids) for name, ids in self.core.subscriptions.items()}
         self._buses += list(self.bus.values())
         self.rx = BusGroup(self.bus)
         self.send_now(self.core, self.bus)  # each AccRef out as it is made

@@ -20,6 +20,7 @@ from hil.emulator.core import EmulatorCore
 from hil.runtime.lifecycle import BusGroup, Node, drain
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 from hil.runtime.spec import SIM_BUS, BenchSpec
+from hil.transport.bus import open_for, open_send_only
 
 RECORDER_WINDOW = 400  # lockstep: cycles the emulator may run ahead of the recorder
 POLL_S = 0.05
@@ -40,9 +41,9 @@ class EmulatorNode(Node):
     def configure(self) -> None:
         self.core = self.with_faults(EmulatorCore(self.spec, self.free_run, self.forever), self.spec)
         self.core.flow_window = RECORDER_WINDOW
-        self.bus = {name: self.spec.open(name, ids) for name, ids in self.core.subscriptions.items()}
+        self.bus = {name: open_for(self.spec.buses[name], ids) for name, ids in self.core.subscriptions.items()}
         if SIM_BUS in self.spec.buses:  # its sim-only frames: sent, never received
-            self.bus[SIM_BUS] = self.spec.open_tx(SIM_BUS)
+            self.bus[SIM_BUS] = open_send_only(self.spec.buses[SIM_BUS])
         self._buses += list(self.bus.values())
         self.drives = BusGroup({n: b for n, b in self.bus.items() if n in self.spec.drive_buses})  # its axes'
         self.send_now(self.core, self.bus)  # each axis's estimate out as it is made

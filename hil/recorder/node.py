@@ -12,12 +12,12 @@ from typing import IO
 
 import can
 
-from hil.recorder.core import RecorderCore
 from hil.logfile.model import RawFrame
+from hil.recorder.core import RecorderCore
 from hil.recorder.writer import MCAPRecorder, frame_of, open_log
 from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
-from hil.transport.bus import to_message
+from hil.transport.bus import open_for, to_message
 
 BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
@@ -72,7 +72,7 @@ class RecorderNode(Node):
                     pass
         # a large queue: under --rt the loop's SCHED_FIFO nodes come first, and on a loaded
         # machine the recorder can fall seconds behind before it catches up
-        self.bus = {name: self.spec.open(name, rcvbuf=RCVBUF) for name in self.spec.buses}
+        self.bus = {name: open_for(rb, rcvbuf=RCVBUF) for name, rb in self.spec.buses.items()}
         self._buses += list(self.bus.values())
         self.core = RecorderCore(self.spec, open_log(self.spec, self.path))
         self.rec = self.core.rec

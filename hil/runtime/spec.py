@@ -8,8 +8,6 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import TYPE_CHECKING
 
-import can
-
 from hil.config import Config
 from hil.errors import BusError
 from hil.logfile.names import SIM_BUS
@@ -20,9 +18,6 @@ if TYPE_CHECKING:
     import pinocchio as pin
 
     from hil.analysis.rta import PlanVerdict
-
-SEND_ONLY_ID = 0x7FF  # the filter of a send-only handle: an ID no bench node sends
-
 
 @dataclass
 class BenchSpec:
@@ -36,7 +31,7 @@ class BenchSpec:
     bus_verdict: PlanVerdict | None = None  # the worst-case bus timing, once planned (`hil.bench.run.plan`)
 
     @classmethod
-    def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> "BenchSpec":
+    def build(cls, cfg: Config, bus_specs: dict[str, str] | None = None, **kw) -> BenchSpec:
         specs = dict(bus_specs or {})
         every = specs.pop("*", None)
         plan = [*cfg.bus_plan(), *([SIM_BUS] if kw.get("sim", True) else [])]
@@ -118,7 +113,7 @@ class BenchSpec:
                 **({SIM_BUS: self.sim_codec} if SIM_BUS in self.buses else {})}
 
     @cached_property
-    def robot(self) -> "pin.Model":
+    def robot(self) -> pin.Model:
         """The robot's Pinocchio model from the config's URDF, checked against its joints. Shared:
         a core that changes its model (the plant's armature and payload) takes a copy."""
         from hil.config import urdf_path
@@ -126,7 +121,7 @@ class BenchSpec:
 
         return load_model(urdf_path(self.cfg), [j.name for j in self.cfg.joints])
 
-    def load(self) -> "BenchSpec":
+    def load(self) -> BenchSpec:
         """Read now what the cores would read on first use: every DBC (the codecs) and the URDF
         (the robot). A core built from a loaded spec opens no file (tests/test_layering.py), and
         nodes forked after it start with both parsed."""
@@ -134,49 +129,3 @@ class BenchSpec:
         if self.sim:
             _ = self.sim_codec
         return self
-
-    def probe(self, emulator: bool = True) -> None:
-        """Open and close every bus once (creating vcanN where needed), so a bus that cannot
-        be opened fails `hil up` with one line before any process starts. Every bus is claimed
-        for this process (`busmod.claim`: a second `hil up` on the same bus is refused), and must
-        be quiet for `busmod.LISTEN_S` (a frame there is someone else's). Without our emulator
-        (`emulator=False`) the drives are expected to talk: the drive buses are not listened to,
-        and on the control bus what an emulator sends (its NodeStatus) is allowed. The sim channel
-        is a bus of the run only with our emulator."""
-        listen = list(self.buses) if emulator else self.control_buses
-        allow = {} if emulator else {"control": {self.control.message(f"NodeStatus_{codec.NODE_EMULATOR}").frame_id}}
-        errors, opened = [], {}
-        for name, rb in self.buses.items():  # claimed in one fixed order: of two benches, one wins
-            try:
-                busmod.claim(rb)
-            except BusError as err:
-                errors.append(str(err))
-                for other in self.buses.values():  # holding none, it can block no one
-                    busmod.release(other)
-                break
-        for name in self.buses if not errors else ():  # every bus, so one message names every fix
-            try:
-                opened[name] = self.open(name)
-            except BusError as err:
-                errors.append(str(err))
-        try:
-            if not errors:
-                heard = busmod.listen({n: b for n, b in opened.items() if n in listen}, allow=allow)
-                errors += [busmod.heard_message(self.buses[n], msg) for n, msg in heard.items()]
-        finally:
-            for b in opened.values():
-                b.shutdown()
-        if errors:
-            raise BusError("; ".join(errors))
-
-    def open_tx(self, name: str) -> can.BusABC:
-        """A send-only handle: its filter passes one ID (SEND_ONLY_ID) that no bench node sends."""
-        return self.open(name, [SEND_ONLY_ID], rcvbuf=1 << 16)
-
-    def open(self, name: str, ids: list[int] | None = None, rcvbuf: int = busmod.RCVBUF) -> can.BusABC:
-        """Open one bus, with exact-ID receive filters when `ids` is given."""
-        filters = None
-        if ids is not None:
-            filters = [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
-                        "extended": i > 0x7FF} for i in ids]
-        return busmod.open_bus(self.buses[name], filters, rcvbuf)

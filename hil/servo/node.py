@@ -11,6 +11,7 @@ from __future__ import annotations
 from hil.runtime.lifecycle import Node, drain, is_fresh
 from hil.runtime.spec import BenchSpec
 from hil.servo.core import ServoCore, Stage
+from hil.transport.bus import open_for
 
 POLL_S = 0.05
 
@@ -24,7 +25,7 @@ class ServoNode(Node):
 
     def configure(self) -> None:
         subs = self.core.subscriptions
-        self.bus = {name: self.spec.open(name, ids) for name, ids in subs.items()}
+        self.bus = {name: open_for(self.spec.buses[name], ids) for name, ids in subs.items()}
         self._buses += list(self.bus.values())
         self.send_now(self.core, self.bus)  # JointState out before the torque is encoded
 

@@ -234,6 +234,24 @@ def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None, rcvbuf: int
         raise BusError(f"cannot open {rb.describe()}: {exc}") from exc
 
 
+SEND_ONLY_ID = 0x7FF  # the filter of a send-only handle: an ID no bench node sends
+
+
+def open_for(rb: ResolvedBus, ids: list[int] | None = None, rcvbuf: int = RCVBUF) -> can.BusABC:
+    """Open one of a run's buses, with exact-ID receive filters when `ids` is given (a core's
+    subscriptions): the kernel then wakes a node only for the frames it takes."""
+    filters = None
+    if ids is not None:
+        filters = [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
+                    "extended": i > 0x7FF} for i in ids]
+    return open_bus(rb, filters, rcvbuf)
+
+
+def open_send_only(rb: ResolvedBus) -> can.BusABC:
+    """A send-only handle: its filter passes one ID (SEND_ONLY_ID) that no bench node sends."""
+    return open_for(rb, [SEND_ONLY_ID], rcvbuf=1 << 16)
+
+
 # ------------------------------------------------------------------ a bus in use
 LISTEN_S = 0.3  # the bench's nodes heartbeat every 10 ms and the drives every 100 ms
 _claims: dict[str, socket.socket] = {}  # held until this process exits
