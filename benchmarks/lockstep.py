@@ -35,13 +35,14 @@ import can
 
 import netns
 from hil.logfile.names import bus_kind
+from hil.transport.bus import SEND_ONLY_ID, exact_filters
 
 SCENARIO = "paper-fig15"  # the bench's scenario: the bare chain has its joints and buses
 N_JOINTS = 3
 ENC, TORQUE = 0x09, 0x0E
 ACC, JS, MON, TRUTH, TICK = 0x100, 0x120, 0x140, 0x1FFF0000, 0x1FFF0100  # TRUTH, TICK: on the sim channel
 RECORDER_STATUS = 0x7F0  # an id nobody sends in the bare chain: the kernel filter drops every frame
-SEND_ONLY = 0x7FF  # a send-only handle's filter, as the bench's (`hil.transport.bus.SEND_ONLY_ID`)
+SEND_ONLY = SEND_ONLY_ID  # a send-only handle's filter, the bench's
 SIM = "sim"  # the sim channel (`hil.logfile.SIM_BUS`): SimTruth, SimTick
 BARE_GROUP, BARE_PORT = 60, 43160  # bus i of the bare chain: 239.74.163.(60 + i), port 43160 + i (no bench's)
 
@@ -85,8 +86,7 @@ _OPEN: list[can.BusABC] = []  # this process's buses
 def _bus(name: str, ids=None, **kw) -> can.BusABC:
     """Open bus `name` of the bare chain (`layout`), with exact-ID kernel filters when `ids` is given."""
     group, port, fd = layout().buses[name]
-    flt = None if ids is None else [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
-                                     "extended": i > 0x7FF} for i in ids]
+    flt = None if ids is None else exact_filters(ids)  # the bench's own (`hil.transport.bus.open_for`)
     _OPEN.append(can.Bus(interface="hil_udp", channel=group, port=port, fd=fd, can_filters=flt, **kw))
     return _OPEN[-1]
 

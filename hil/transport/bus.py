@@ -237,14 +237,15 @@ def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None, rcvbuf: int
 SEND_ONLY_ID = 0x7FF  # the filter of a send-only handle: an ID no bench node sends
 
 
+def exact_filters(ids: list[int]) -> list[dict]:
+    """python-can receive filters that pass exactly these arbitration ids (above 0x7FF: 29-bit)."""
+    return [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF, "extended": i > 0x7FF} for i in ids]
+
+
 def open_for(rb: ResolvedBus, ids: list[int] | None = None, rcvbuf: int = RCVBUF) -> can.BusABC:
     """Open one of a run's buses, with exact-ID receive filters when `ids` is given (a core's
     subscriptions): the kernel then wakes a node only for the frames it takes."""
-    filters = None
-    if ids is not None:
-        filters = [{"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF,
-                    "extended": i > 0x7FF} for i in ids]
-    return open_bus(rb, filters, rcvbuf)
+    return open_bus(rb, None if ids is None else exact_filters(ids), rcvbuf)
 
 
 def open_send_only(rb: ResolvedBus) -> can.BusABC:
