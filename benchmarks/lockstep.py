@@ -35,7 +35,8 @@ import can
 
 import netns
 from hil.logfile.names import bus_kind
-from hil.transport.bus import SEND_ONLY_ID, exact_filters
+from hil.protocol.frame import Frame
+from hil.transport.bus import SEND_ONLY_ID, exact_filters, recv_frame, send_frame
 
 SCENARIO = "paper-fig15"  # the bench's scenario: the bare chain has its joints and buses
 N_JOINTS = 3
@@ -113,7 +114,7 @@ def _proc(target, *args):
 
 
 def _msg(i, n, fd=True):
-    return can.Message(arbitration_id=i, is_extended_id=i > 0x7FF, is_fd=fd, data=bytes(n), check=False)
+    return Frame(i, bytes(n), i > 0x7FF, fd)
 
 
 def _rt(role, rt):
@@ -140,13 +141,13 @@ def _bare_emulator(cycles, ready, go, result, rt):
     t0 = time.perf_counter()
     for k in range(cycles):
         for j in range(N_JOINTS):
-            drives[lay.drive[j]].send(_msg((j << 5) | ENC, 8, fd=False))
+            send_frame(drives[lay.drive[j]], _msg((j << 5) | ENC, 8, fd=False))
         got = 0
         while got < N_JOINTS:
             if rx.recv(2.0) is None:
                 raise SystemExit("bare emulator: timeout")
             got += 1
-        sim.send(_msg(TRUTH, 64))
+        send_frame(sim, _msg(TRUTH, 64))
     result.put(cycles / (time.perf_counter() - t0))
 
 
@@ -158,12 +159,12 @@ def _bare_servo(j, cycles, ready, go, rt):
     ready.release()
     go.wait()
     for k in range(cycles):
-        if drive.recv(2.0) is None:
+        if recv_frame(drive, 2.0) is None:
             raise SystemExit("bare servo: timeout")
-        if k > 0 and control.recv(2.0) is None:
+        if k > 0 and recv_frame(control, 2.0) is None:
             raise SystemExit("bare servo: no AccRef")
-        drive.send(_msg((j << 5) | TORQUE, 4, fd=False))
-        control.send(_msg(JS + j, 20))
+        send_frame(drive, _msg((j << 5) | TORQUE, 4, fd=False))
+        send_frame(control, _msg(JS + j, 20))
 
 
 def _bare_controller(cycles, ready, go, rt):
@@ -182,8 +183,8 @@ def _bare_controller(cycles, ready, go, rt):
             if rx.recv(2.0) is None:
                 raise SystemExit("bare controller: timeout")
         for j in range(N_JOINTS):
-            buses[lay.control[j]].send(_msg(ACC + j, 8))
-        buses["control"].send(_msg(MON, 64))
+            send_frame(buses[lay.control[j]], _msg(ACC + j, 8))
+        send_frame(buses["control"], _msg(MON, 64))
 
 
 def _bare_recorder(stop, ready, rt):
@@ -196,7 +197,7 @@ def _bare_recorder(stop, ready, rt):
     ready.release()
     while not stop.is_set():
         for b in buses:
-            while b.recv(0.0) is not None:
+            while recv_frame(b, 0.0) is not None:
                 pass
         time.sleep(BATCH_S)
 

@@ -55,11 +55,12 @@ import tempfile
 import threading
 import time
 
-import can
 import numpy as np
 
 import netns
 import node_cost
+from hil.protocol.frame import Frame
+from hil.transport.bus import recv_frame, send_frame
 from lockstep import (ACC, ENC, JS, MON, N_JOINTS, RECORDER_STATUS, SEND_ONLY, SIM, TICK, TORQUE, TRUTH,
                       _bus, _controls_of_controller, _drives_of_emulator, _proc, _rt, layout)
 
@@ -211,16 +212,15 @@ def _name(name: str) -> None:
         pass
 
 
-def _frame(i: int, n: int, k: int, fd: bool = True) -> can.Message:
-    return can.Message(arbitration_id=i, is_extended_id=i > 0x7FF, is_fd=fd,
-                       data=(k & 0xFFFFFFFF).to_bytes(4, "little") + bytes(n - 4), check=False)
+def _frame(i: int, n: int, k: int, fd: bool = True) -> Frame:
+    return Frame(i, (k & 0xFFFFFFFF).to_bytes(4, "little") + bytes(n - 4), i > 0x7FF, fd)
 
 
-def _k(msg: can.Message) -> int:
+def _k(msg: Frame) -> int:
     return int.from_bytes(msg.data[:4], "little")
 
 
-def _fresh(msg: can.Message) -> bool:
+def _fresh(msg: Frame) -> bool:
     """`hil.runtime.lifecycle.is_fresh`: received less than half a period ago."""
     return msg.timestamp > 0 and time.time() - msg.timestamp < 0.5 * T
 
@@ -263,15 +263,15 @@ def _rt_emulator(cycles, busy, ready, go, out, rt, record_to=None):
             set_fifo_priority(urgent)
         clock.sleep_until(t0 + k * T, busy)
         for j in range(N_JOINTS):
-            drives[lay.drive[j]].send(_frame((j << 5) | ENC, 8, k, fd=False))
+            send_frame(drives[lay.drive[j]], _frame((j << 5) | ENC, 8, k, fd=False))
         if calm:
             set_fifo_priority(calm)
         clock.sleep_until(t0 + (k + 0.5) * T)
-        sim.send(_frame(TRUTH, 64, k - 1))
-        sim.send(_frame(TICK, 8, k - 1))
+        send_frame(sim, _frame(TRUTH, 64, k - 1))
+        send_frame(sim, _frame(TICK, 8, k - 1))
         got = 0
         for drive in drives.values():
-            while (msg := drive.recv(0.0)) is not None:
+            while (msg := recv_frame(drive, 0.0)) is not None:
                 got += _k(msg) == k
         cutoff = t0 + (k + 1 - LATE_MARGIN) * T
         while got < N_JOINTS:
@@ -301,19 +301,19 @@ def _rt_servo(j, ready, stop, rt):
     control = _bus(lay.control[j], [ACC + j])
     ready.release()
     while True:
-        msg = drive.recv(0.05)
+        msg = recv_frame(drive, 0.05)
         if msg is None:
             if stop.is_set():
                 return
             continue
         if not _fresh(msg):  # a stall held us up: take the backlog, act on the newest
-            while (m := drive.recv(0.0)) is not None:
+            while (m := recv_frame(drive, 0.0)) is not None:
                 msg = m
         k = _k(msg)
-        while (ref := control.recv(0.0)) is not None and _k(ref) < k - 1:
+        while (ref := recv_frame(control, 0.0)) is not None and _k(ref) < k - 1:
             pass  # AccRef(k-1) cannot be queued behind anything newer
-        control.send(_frame(JS + j, 20, k))
-        drive.send(_frame((j << 5) | TORQUE, 8, k, fd=False))
+        send_frame(control, _frame(JS + j, 20, k))
+        send_frame(drive, _frame((j << 5) | TORQUE, 8, k, fd=False))
 
 
 def _rt_controller(ready, stop, rt):
@@ -338,13 +338,13 @@ def _rt_controller(ready, stop, rt):
         latest[msg.arbitration_id - JS] = _k(msg)
         if not _fresh(msg):  # we are late: skip to the newest
             for control in buses.values():
-                while (m := control.recv(0.0)) is not None:
+                while (m := recv_frame(control, 0.0)) is not None:
                     latest[m.arbitration_id - JS] = _k(m)
         k = latest[0]
         if k > sent and all(x == k for x in latest):
             for jj in range(N_JOINTS):
-                buses[lay.control[jj]].send(_frame(ACC + jj, 8, k))
-            buses["control"].send(_frame(MON, 64, k))
+                send_frame(buses[lay.control[jj]], _frame(ACC + jj, 8, k))
+            send_frame(buses["control"], _frame(MON, 64, k))
             sent = k
 
 
@@ -425,15 +425,15 @@ def _rt_servos(ready, stop, rt):
         newest = {one[1].arbitration_id: one[1]}
         if not _fresh(one[1]):  # a stall held us up: take the backlog, act on each joint's newest
             for drive in drives.values():
-                while (m := drive.recv(0.0)) is not None:
+                while (m := recv_frame(drive, 0.0)) is not None:
                     newest[m.arbitration_id] = m
         for fid, msg in newest.items():
             j, k = fid >> 5, _k(msg)
             control = controls[lay.control[j]]
-            while (ref := control.recv(0.0)) is not None and _k(ref) < k - 1:
+            while (ref := recv_frame(control, 0.0)) is not None and _k(ref) < k - 1:
                 pass  # the AccRefs of k-1 cannot be queued behind anything newer
-            control.send(_frame(JS + j, 20, k))
-            drives[lay.drive[j]].send(_frame((j << 5) | TORQUE, 8, k, fd=False))
+            send_frame(control, _frame(JS + j, 20, k))
+            send_frame(drives[lay.drive[j]], _frame((j << 5) | TORQUE, 8, k, fd=False))
 
 
 # ------------------------------------------------------------------ runs

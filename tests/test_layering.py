@@ -176,16 +176,33 @@ def test_the_spec_describes_the_buses_and_opens_none():
     assert "can" not in imported(path)
 
 
-def test_a_received_message_reads_as_a_frame_and_a_frame_is_sent_as_one():
+def test_the_transport_edge_turns_a_frame_into_a_message_and_back():
+    """What a core sends goes out as python-can's Message with the same fields (`to_message`),
+    and a Message python-can receives (socketcan, pcan, ...) reaches a core as a Frame with the
+    same fields (`from_message`)."""
     import can
 
     from hil.protocol.frame import Frame
-    from hil.transport.bus import to_message
+    from hil.transport.bus import from_message, to_message
 
     for kw in ({"is_fd": True, "bitrate_switch": True}, {"is_extended_id": True}, {"is_remote_frame": True, "dlc": 8}):
         kw = {"is_extended_id": False, **kw}  # python-can's default is an extended id, a Frame's a standard one
         data = b"" if kw.get("is_remote_frame") else b"\x01\x02\x03"
         f = Frame(0x123, bytearray(data), timestamp=1.5, **kw)
         m = can.Message(arbitration_id=0x123, data=data, timestamp=1.5, check=False, **kw)
-        assert all(getattr(m, a) == getattr(f, a) for a in Frame.__slots__), kw  # what a core reads
         assert all(getattr(to_message(f), a) == getattr(m, a) for a in Frame.__slots__), kw
+        got = from_message(m)
+        assert type(got) is Frame and all(getattr(got, a) == getattr(f, a) for a in Frame.__slots__), kw
+
+
+RUNNERS = ["hil/runtime/lifecycle.py", "hil/servo/node.py", "hil/controller/node.py", "hil/emulator/node.py"]
+
+
+@pytest.mark.parametrize("rel", RUNNERS)
+def test_a_runner_receives_frames_only_through_the_transport_edge(rel):
+    """A runner that feeds a core never calls a bus's own `recv` (python-can's Message): it
+    receives through `hil.transport.bus.recv_frame`, or a `BusGroup` that does."""
+    calls = [n for n in ast.walk(ast.parse((ROOT / rel).read_text()))
+             if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "recv"
+             and not (isinstance(n.func.value, ast.Attribute) and n.func.value.attr in ("rx", "drives"))]
+    assert not calls, f"{rel}:{calls[0].lineno} calls a bus's recv: use recv_frame"

@@ -196,3 +196,107 @@ print(subprocess.run([sys.executable, "-c", code]).returncode)
     assert out[4].startswith("True ") and "control bus udp:239.74.163.61:45020 is in use (another `hil up` on this " \
         "host holds it)" in out[4]
     assert out[5] == "0"
+
+
+def test_a_received_frame_is_what_python_can_receives():
+    """`recv_frame` (the bench's receive path: a Frame built from the datagram, no can.Message)
+    gives every field python-can's `recv` gives for the same datagram, the kernel's receive time
+    included; through exact-ID filters, masked ones (python-can's user-space test) and none. A
+    wait that hears only filtered-out frames still ends at its timeout, with None."""
+    out = _run_in_netns("""
+import can, json, time
+from hil.protocol.frame import Frame
+from hil.transport.bus import exact_filters, recv_frame
+kw = dict(interface="hil_udp", channel="239.74.163.56", port=45007)
+tx, ref = can.Bus(**kw), can.Bus(**kw)
+exact = can.Bus(**kw, can_filters=exact_filters([0x123, 0x1ABCDE, 0x7EE]))
+masked = can.Bus(**kw, can_filters=[{"can_id": 0x100, "can_mask": 0x700}, {"can_id": 0x7EE, "can_mask": 0x7FF}])
+plain = can.Bus(**kw)
+tx.send(can.Message(arbitration_id=0x7ED, data=b"warm", is_extended_id=False))  # kernel stamps on (see above)
+time.sleep(0.2)
+for b in (ref, exact, masked, plain):
+    while recv_frame(b, 0.2) is not None:
+        pass
+sent = [can.Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE, data=bytes(range(64)), is_extended_id=True, is_fd=True, bitrate_switch=True),
+        can.Message(arbitration_id=0x222, is_extended_id=False, is_remote_frame=True, dlc=8),
+        can.Message(arbitration_id=0x7EE, data=b"end", is_extended_id=False)]
+for m in sent:
+    tx.send(m)
+def fields(f):
+    return [f.arbitration_id, bytes(f.data).hex(), f.is_extended_id, f.is_fd, f.bitrate_switch, f.is_remote_frame,
+            f.dlc, round(f.timestamp * 1e9)]
+out = {"ref": [], "exact": [], "masked": [], "plain": [], "types": set()}
+for name, b in (("ref", ref), ("exact", exact), ("masked", masked), ("plain", plain)):
+    while True:
+        f = b.recv(30) if name == "ref" else recv_frame(b, 30)
+        if name != "ref":
+            out["types"].add(type(f).__name__)
+        out[name].append(fields(f))
+        if f.arbitration_id == 0x7EE:
+            break
+tx.send(can.Message(arbitration_id=0x555, data=b"x", is_extended_id=False))  # exact does not take it
+t = time.monotonic()
+none = recv_frame(exact, 0.3)
+out["timeout"] = [none is None, time.monotonic() - t]
+out["types"] = sorted(out["types"])
+print(json.dumps(out))
+""")
+    import json
+
+    got = json.loads(out)
+    ref = got["ref"]
+    assert [f[0] for f in ref] == [0x123, 0x1ABCDE, 0x222, 0x7EE]
+    assert got["plain"] == ref
+    assert got["exact"] == [f for f in ref if f[0] in (0x123, 0x1ABCDE, 0x7EE)]
+    assert got["masked"] == [f for f in ref if f[0] in (0x123, 0x7EE)]  # 0x1ABCDE & 0x700 != 0x100
+    assert ref[2][5:7] == [True, 8]  # the RTR request and its asked length
+    assert got["types"] == ["Frame"]
+    assert got["timeout"][0] and 0.29 <= got["timeout"][1] < 10, got["timeout"]
+
+
+def test_a_frame_sent_is_the_datagram_python_can_makes_of_it():
+    """`send_frame` puts on the wire exactly what python-can's `pack_message` makes of the same
+    frame as a can.Message (the bench's frames as the codecs build them: FD, extended, an RTR
+    request), so python-can's udp_multicast tools read the bench's traffic."""
+    out = _run_in_netns("""
+import can, socket
+from can.interfaces.udp_multicast.utils import pack_message
+from hil.protocol.frame import Frame
+from hil.transport.bus import send_frame, to_message
+tx = can.Bus(interface="hil_udp", channel="239.74.163.57", port=45008)
+spy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+spy.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+spy.bind(("239.74.163.57", 45008))
+spy.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton("239.74.163.57") + socket.inet_aton("127.0.0.1"))
+spy.settimeout(30)
+frames = [Frame(0x120, bytearray(range(20)), False, True, True), Frame(0x1ABCDE, bytearray(b"xy"), True),
+          Frame(0x0A9, b"", is_remote_frame=True, dlc=8), Frame(0x7FF, bytearray(8), timestamp=12.5)]
+same = []
+for f in frames:
+    send_frame(tx, f)
+    same.append(spy.recv(1024) == pack_message(to_message(f)))
+print(same)
+""")
+    assert out.split() == ["[True,", "True,", "True,", "True]"]
+
+
+def test_a_datagram_that_is_not_a_frame_is_not_received():
+    """Anything else on the group (not msgpack, or not python-can's layout) is skipped, never
+    handed on as a frame and never a crash; the frames around it still come."""
+    out = _run_in_netns("""
+import can, msgpack, socket
+from hil.transport.bus import recv_frame
+kw = dict(interface="hil_udp", channel="239.74.163.58", port=45009)
+tx, rx = can.Bus(**kw), can.Bus(**kw)
+junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+junk.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+junk.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+tx.send(can.Message(arbitration_id=0x101, data=b"a", is_extended_id=False))
+for d in (b"\\xc1garbage", msgpack.packb([1, 2]), msgpack.packb({"arbitration_id": 5}), b""):
+    junk.sendto(d, ("239.74.163.58", 45009))
+tx.send(can.Message(arbitration_id=0x102, data=b"b", is_extended_id=False))
+got = [hex(f.arbitration_id) for f in iter(lambda: recv_frame(rx, 2.0), None)]
+print(" ".join(got))
+""")
+    assert out.split() == ["0x101", "0x102"]

@@ -20,7 +20,7 @@ from hil.emulator.core import EmulatorCore
 from hil.runtime.lifecycle import BusGroup, Node, drain
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 from hil.runtime.spec import SIM_BUS, BenchSpec
-from hil.transport.bus import open_for, open_send_only
+from hil.transport.bus import open_for, open_send_only, recv_frame
 
 RECORDER_WINDOW = 400  # lockstep: cycles the emulator may run ahead of the recorder
 POLL_S = 0.05
@@ -128,7 +128,7 @@ class EmulatorNode(Node):
                 drain(control, self._feed_control)
                 continue
             if core.waiting_recorder:
-                msg = control.recv(timeout=POLL_S)
+                msg = recv_frame(control, POLL_S)
                 if msg is not None:
                     self._feed_control(msg)
             else:

@@ -1,11 +1,10 @@
 """A CAN (FD) frame as the bench handles it: what the codecs build, and what the cores, the
 engines, the fault plan, the wire model and the recorder read.
 
-python-can's `can.Message` is the transport's type, not the bench's: a runner hands a frame
-to its bus as one (`hil.transport.bus.to_message`). A frame a bus receives is python-can's
-Message, which has every attribute a Frame has, under the same names and with the same
-meaning, so a core reads either alike (`tests/test_layering.py` holds both to that) and the
-receive path converts nothing.
+python-can's `can.Message` is the transport's type, not the bench's. It appears only at the
+transport's edge (`hil.transport.bus`): a runner sends and receives Frames (`send_frame`,
+`recv_frame`); the udp backend packs and unpacks its datagrams from and to them directly,
+any other interface's frames are converted (`to_message`, `from_message`).
 """
 
 from __future__ import annotations

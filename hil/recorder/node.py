@@ -17,7 +17,7 @@ from hil.recorder.core import RecorderCore
 from hil.recorder.writer import MCAPRecorder, frame_of, open_log
 from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
-from hil.transport.bus import open_for, to_message
+from hil.transport.bus import open_for, send_frame
 
 BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
@@ -114,7 +114,7 @@ class RecorderNode(Node):
 
     def _progress(self) -> None:
         for bus, msg in self.core.poll(self.clock.now()):
-            self.bus[bus].send(to_message(msg))
+            send_frame(self.bus[bus], msg)
             msg.timestamp = time.time()
             self.rec.record(bus, msg)  # recorded as sent: a socket does not receive its own frames
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Callable, Protocol, runtime_checkable
 
 from hil.logfile.events import Event  # what a core reports: one class a kind of event
-from hil.protocol.frame import Frame  # what it hears and sends (a received can.Message reads the same)
+from hil.protocol.frame import Frame  # what it hears and sends (`hil.transport.bus` converts at the edge)
 
 Outgoing = tuple[str, Frame]  # (bus name, frame), as a core sends it
 

@@ -22,7 +22,8 @@ from typing import IO, Callable
 import can
 
 from hil.errors import NodeFault
-from hil.transport.bus import to_message
+from hil.protocol.frame import Frame
+from hil.transport.bus import recv_frame, send_frame
 
 PR_SET_TIMERSLACK = 29
 
@@ -105,14 +106,14 @@ class Status:
         self._emit({"node": self.node, "type": "event", "event": event, **fields})
 
 
-def drain(bus: can.BusABC, handle: Callable[[can.Message], None], limit: int = 10_000,
+def drain(bus: can.BusABC, handle: Callable[[Frame], None], limit: int = 10_000,
           until: Callable[[], bool] | None = None) -> int:
     """Handle every frame already queued, without blocking; or, with `until`, stop as soon as
     it holds, which spares the poll that finds the queue empty (15 us in place on this VM: a
     syscall and an exception) when the frame a loop waits for is the last one queued."""
     n = 0
     while n < limit:
-        msg = bus.recv(timeout=0.0)
+        msg = recv_frame(bus, 0.0)
         if msg is None:
             break
         handle(msg)
@@ -135,13 +136,13 @@ class BusGroup:
         self._fd_list = list(self.fds or ())
         self._one = next(iter(self.buses.items())) if len(self.buses) == 1 else None
 
-    def recv(self, timeout: float) -> tuple[str, can.Message] | None:
+    def recv(self, timeout: float) -> tuple[str, Frame] | None:
         """The next frame of any bus (name, frame), waiting up to `timeout`: one bus in its own
         recv, several in one select() on their sockets, or where an interface has none, in
         turns of 1 ms."""
         if self._one is not None:
             name, bus = self._one
-            msg = bus.recv(timeout=timeout)
+            msg = recv_frame(bus, timeout)
             return None if msg is None else (name, msg)
         fds, buses = self.fds, self.buses
         deadline = time.monotonic() + max(0.0, timeout)
@@ -152,7 +153,7 @@ class BusGroup:
             else:
                 names = list(buses)
             for name in names:
-                msg = buses[name].recv(timeout=0.0 if fds is not None else 0.001 / len(buses))
+                msg = recv_frame(buses[name], 0.0 if fds is not None else 0.001 / len(buses))
                 if msg is not None:
                     return name, msg
             if time.monotonic() >= deadline:
@@ -168,12 +169,12 @@ class BusGroup:
         ready, _, _ = select.select([*self._fd_list, *also], [], [], max(0.0, timeout))
         return [fds[fd] for fd in ready if fd in fds], [fd for fd in ready if fd not in fds]
 
-    def drain(self, handle: Callable[[str, can.Message], None]) -> int:
+    def drain(self, handle: Callable[[str, Frame], None]) -> int:
         """`drain` of each bus: every frame already queued, `handle(name, frame)`."""
         return sum(drain(bus, lambda m, name=name: handle(name, m)) for name, bus in self.buses.items())
 
 
-def is_fresh(msg: can.Message, period_s: float) -> bool:
+def is_fresh(msg: Frame, period_s: float) -> bool:
     """Received (kernel timestamp) less than half a period ago: nothing newer of a periodic
     frame can be queued behind it, so there is no backlog to skip."""
     return msg.timestamp > 0 and time.time() - msg.timestamp < 0.5 * period_s
@@ -242,7 +243,7 @@ class Node:
     def send_now(core, buses: dict[str, can.BusABC]) -> None:
         """From now on each frame the core makes goes on its bus at once, not at the next
         `flush` (`Outbox.send_now`)."""
-        core.send_now = lambda bus, msg: buses[bus].send(to_message(msg))
+        core.send_now = lambda bus, msg: send_frame(buses[bus], msg)
 
     def flush(self, core, buses: dict[str, can.BusABC]) -> None:
         """Send what the core has still to send, and report its events."""
@@ -251,7 +252,7 @@ class Node:
             self.status.event("fault_injected", kind="kill", target=self.name, cycle=core.k)
             os.kill(os.getpid(), signal.SIGKILL)
         for bus, msg in core.take():
-            buses[bus].send(to_message(msg))
+            send_frame(buses[bus], msg)
         for ev in core.events:
             self.status.event(ev.name, **ev.fields())
         core.events.clear()

@@ -11,7 +11,7 @@ from __future__ import annotations
 from hil.runtime.lifecycle import Node, drain, is_fresh
 from hil.runtime.spec import BenchSpec
 from hil.servo.core import ServoCore, Stage
-from hil.transport.bus import open_for
+from hil.transport.bus import open_for, recv_frame
 
 POLL_S = 0.05
 
@@ -45,7 +45,7 @@ class ServoNode(Node):
         for stage, bus, poll_s in ((Stage.WAIT_CONTROLLER, self.core.control_bus, POLL_S),
                                    (Stage.BRINGUP, self.core.drive_bus, 0.01)):
             while not self.stop and core.stage is stage:
-                msg = self.bus[bus].recv(timeout=poll_s)
+                msg = recv_frame(self.bus[bus], poll_s)
                 if msg is not None:
                     self._feed(bus, msg)
                 self._poll()
@@ -68,7 +68,7 @@ class ServoNode(Node):
                 core.begin_stop(self.clock.now())
             waiting = core.awaiting()
             if waiting == on:  # the encoder sample
-                msg = drive.recv(timeout=self._wait_s())
+                msg = recv_frame(drive, self._wait_s())
                 if msg is not None:
                     self._feed(on, msg)
                     if not lockstep and core.enc:
@@ -77,7 +77,7 @@ class ServoNode(Node):
                         # AccRef(k) cannot precede our JointState(k): none is queued behind (k-1)'s
                         drain(control, lambda m: self._feed(ctl, m), until=core.ref_in)
             elif waiting == ctl:  # lockstep: the reference of k-1
-                msg = control.recv(timeout=self._wait_s())
+                msg = recv_frame(control, self._wait_s())
                 if msg is not None:
                     self._feed(ctl, msg)
             self._poll()

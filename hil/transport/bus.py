@@ -24,6 +24,7 @@ import can
 from hil.config import BusConfig
 from hil.errors import BusError
 from hil.logfile.names import bus_kind
+from hil.protocol.frame import Frame
 
 CAN_FD_MTU = 72
 CAN_MTU = 16
@@ -36,6 +37,34 @@ def to_message(frame) -> can.Message:
                        is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
                        is_fd=frame.is_fd, bitrate_switch=frame.bitrate_switch, dlc=frame.dlc,
                        data=frame.data, check=False)
+
+
+def from_message(msg: can.Message) -> Frame:
+    """A frame python-can received, as the bench's Frame: the one place the transport's type
+    becomes the bench's on the way in (its receive time kept; its data not copied)."""
+    return Frame(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+                 msg.is_remote_frame, msg.dlc, msg.timestamp)
+
+
+def send_frame(bus: can.BusABC, frame: Frame) -> None:
+    """Send a bench frame: the udp backend packs it itself (`LoopbackUdpBus.send_frame`, the
+    datagram python-can would make of it); any other interface gets it as a can.Message."""
+    own = getattr(bus, "send_frame", None)
+    if own is not None:
+        own(frame)
+    else:
+        bus.send(to_message(frame))
+
+
+def recv_frame(bus: can.BusABC, timeout: float | None) -> Frame | None:
+    """The bus's next frame as a Frame, waiting up to `timeout`; None if none came. The udp
+    backend builds the Frame itself (`LoopbackUdpBus.recv_frame`: no can.Message made); any
+    other interface's message is converted (`from_message`)."""
+    own = getattr(bus, "recv_frame", None)
+    if own is not None:
+        return own(timeout)
+    msg = bus.recv(timeout=timeout)
+    return None if msg is None else from_message(msg)
 
 
 def udp_group(bus: str) -> str:

@@ -17,12 +17,15 @@ import ipaddress
 import select
 import socket
 import struct
+import time
 from typing import TYPE_CHECKING, Any
 
 import can
-import msgpack
 from can import BusABC, CanProtocol
 from can.interfaces.udp_multicast.utils import pack_message
+from msgpack import packb, unpackb
+
+from hil.protocol.frame import Frame
 
 if TYPE_CHECKING:
     from hil.logfile.model import RawFrame
@@ -37,6 +40,11 @@ SO_ATTACH_FILTER, SO_DETACH_FILTER = 26, 27
 # Offsets in the UDP datagram as the socket filter sees it (8-byte UDP header first) of
 # python-can's msgpack layout: {"timestamp": float64, "arbitration_id": int, ...}.
 _OFF_MAP, _OFF_TS_TYPE, _OFF_ID_TYPE, _OFF_ID = 8, 8 + 11, 8 + 35, 8 + 36
+
+
+# the keys of python-can's layout (`pack_message`), as `_read` unpacks them
+_KEYS = frozenset((b"timestamp", b"arbitration_id", b"is_extended_id", b"is_remote_frame", b"is_error_frame",
+                   b"channel", b"dlc", b"data", b"is_fd", b"bitrate_switch", b"error_state_indicator"))
 
 
 def id_filter_program(ids: list[int]) -> list[tuple[int, int, int, int]]:
@@ -157,58 +165,109 @@ class LoopbackUdpBus(BusABC):
         return self._rx.fileno()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
+        self._send(msg.is_fd, pack_message(msg))
+
+    def send_frame(self, frame: Frame) -> None:
+        """`send` of a bench Frame (`hil.transport.bus.send_frame`): the datagram `pack_message`
+        makes of the same frame as a can.Message, byte for byte, without making the Message."""
+        self._send(frame.is_fd, packb({
+            "timestamp": frame.timestamp, "arbitration_id": frame.arbitration_id,
+            "is_extended_id": frame.is_extended_id, "is_remote_frame": frame.is_remote_frame,
+            "is_error_frame": False, "channel": None, "dlc": frame.dlc, "data": frame.data, "is_fd": frame.is_fd,
+            "bitrate_switch": frame.bitrate_switch, "error_state_indicator": False}, use_bin_type=True))
+
+    def _send(self, fd: bool, datagram: bytes) -> None:
+        if fd and self._can_protocol is not CanProtocol.CAN_FD:
             raise can.CanOperationError("cannot send a CAN FD frame on a classic hil_udp bus")
         try:
-            self._tx.sendto(pack_message(msg), self._addr)
+            self._tx.sendto(datagram, self._addr)
         except OSError as exc:
             raise can.CanOperationError(f"hil_udp send: {exc}") from exc
 
     def _read(self, block: bool) -> dict | None:
-        """One datagram, unpacked, with the kernel's receive time in ns under "t_ns"; None when
-        nothing is queued (non-blocking) or it was our own frame, looped back by the kernel."""
+        """One datagram, unpacked with its keys as bytes (`raw`: no key decoded), and the kernel's
+        receive time in ns under b"t_ns"; None when nothing is queued (non-blocking), it was our
+        own frame, looped back by the kernel, or it is not a frame in python-can's layout."""
         if block:
             data, anc, _flags, src = self._rx.recvmsg(512, _ANC)
         else:
             data, anc, _flags, src = self._rx.recvmsg(512, _ANC, socket.MSG_DONTWAIT)  # BlockingIOError
         if src[1] == self._tx_port and src[0] == LOOPBACK and not self._own:
             return None
-        d = msgpack.unpackb(data, raw=False)
-        d["t_ns"] = None
+        try:
+            d = unpackb(data, raw=True)
+        except (ValueError, TypeError):  # msgpack's errors: not a frame at all
+            return None
+        if type(d) is not dict or not _KEYS <= d.keys():  # nor is a datagram of another layout
+            return None
+        d[b"t_ns"] = None
         for level, typ, val in anc:
             if level == socket.SOL_SOCKET and typ == SO_TIMESTAMPNS:
                 sec, nsec = struct.unpack("qq", val)
-                d["t_ns"] = sec * 1_000_000_000 + nsec
+                d[b"t_ns"] = sec * 1_000_000_000 + nsec
             elif level == socket.SOL_SOCKET and typ == SO_RXQ_OVFL:
                 self.rx_dropped = struct.unpack("I", val)[0]
-        if d["is_fd"] and self._can_protocol is not CanProtocol.CAN_FD:
+        if d[b"is_fd"] and self._can_protocol is not CanProtocol.CAN_FD:
             return None
         return d
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+    def _next(self, timeout: float | None) -> dict | None:
+        """The next datagram that passes the exact-ID filter (`_read`'s dict, its receive time in s
+        under b"timestamp"); None by `timeout`, or sooner when only others' frames came."""
         while True:
             # a frame already queued is taken without a select(): one syscall, not two
             try:
                 d = self._read(block=False)
             except BlockingIOError:
                 if timeout == 0.0:
-                    return None, False  # a poll: no select() to learn what recvmsg just said
+                    return None  # a poll: no select() to learn what recvmsg just said
                 if timeout is not None:
                     ready, _, _ = select.select([self._rx], [], [], timeout)
                     if not ready:
-                        return None, False
+                        return None
                 d = self._read(block=True)
             if d is None:
                 timeout = 0.0 if timeout is not None else None
                 continue
             exact = self._exact
-            if exact is not None and (d["arbitration_id"], d["is_extended_id"]) not in exact:
+            if exact is not None and (d[b"arbitration_id"], d[b"is_extended_id"]) not in exact:
                 timeout = 0.0 if timeout is not None else None  # filtered out: as if not received
                 continue
-            t_ns = d.pop("t_ns")
+            t_ns = d[b"t_ns"]
             if t_ns is not None:
-                d["timestamp"] = t_ns * 1e-9
-            return can.Message(check=False, **d), exact is not None
+                d[b"timestamp"] = t_ns * 1e-9
+            return d
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        d = self._next(timeout)
+        if d is None:
+            return None, False
+        channel = d[b"channel"]
+        return can.Message(
+            timestamp=d[b"timestamp"], arbitration_id=d[b"arbitration_id"], is_extended_id=d[b"is_extended_id"],
+            is_remote_frame=d[b"is_remote_frame"], is_error_frame=d[b"is_error_frame"],
+            channel=channel.decode() if isinstance(channel, bytes) else channel, dlc=d[b"dlc"], data=d[b"data"],
+            is_fd=d[b"is_fd"], bitrate_switch=d[b"bitrate_switch"], error_state_indicator=d[b"error_state_indicator"],
+            check=False), self._exact is not None
+
+    def recv_frame(self, timeout: float | None) -> Frame | None:
+        """`recv`, as the bench's Frame (`hil.transport.bus.recv_frame`), built from the datagram
+        with no can.Message in between. Masked (not exact-ID) filters: through `recv`."""
+        if self._exact is None and self._filters:
+            from hil.transport.bus import from_message
+
+            m = self.recv(timeout)
+            return None if m is None else from_message(m)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            d = self._next(timeout)
+            if d is not None:
+                return Frame(d[b"arbitration_id"], d[b"data"], d[b"is_extended_id"], d[b"is_fd"],
+                             d[b"bitrate_switch"], d[b"is_remote_frame"], d[b"dlc"], d[b"timestamp"])
+            if deadline is not None:
+                timeout = deadline - time.monotonic()
+                if timeout <= 0:
+                    return None
 
     def recv_frames(self, limit: int) -> list[RawFrame]:
         """Up to `limit` queued frames, without blocking, as (receive time ns, arbitration_id,
@@ -222,9 +281,9 @@ class LoopbackUdpBus(BusABC):
             except BlockingIOError:
                 break
             if d is not None:
-                t_ns = d["t_ns"] if d["t_ns"] is not None else int(d["timestamp"] * 1e9)
-                out.append((t_ns, d["arbitration_id"], d["is_extended_id"], d["is_fd"], d["bitrate_switch"],
-                            d["data"]))
+                t_ns = d[b"t_ns"] if d[b"t_ns"] is not None else int(d[b"timestamp"] * 1e9)
+                out.append((t_ns, d[b"arbitration_id"], d[b"is_extended_id"], d[b"is_fd"], d[b"bitrate_switch"],
+                            d[b"data"]))
         return out
 
     def shutdown(self) -> None:
