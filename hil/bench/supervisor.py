@@ -29,7 +29,7 @@ from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
 from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, BusGroup
 from hil.runtime.spec import BenchSpec
-from hil.transport.bus import open_for, open_send_only, to_message
+from hil.transport.bus import open_for, open_send_only, send_frame
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
 RECORDER_GRACE_S = 5.0  # the recorder drains and finalizes: this long, and longer while it still reports
@@ -220,7 +220,7 @@ class Supervisor:
             joint = self.spec.cfg.joints[p.joint]
             node = joint.node_id
             try:
-                self.drive_tx[joint.drive_bus].send(self.estop_frames[node])
+                send_frame(self.drive_tx[joint.drive_bus], self.estop_frames[node])
                 estop = node
             except Exception:  # noqa: BLE001 - the stop goes on whatever the bus does
                 pass
@@ -324,7 +324,7 @@ class Supervisor:
             # sends only (Estop to a dead servo's axis), so its receive queue stays small; the
             # frames are built now, so that a fault costs a send and no DBC resolution
             self.drive_tx = {b: open_send_only(self.spec.buses[b]) for b in self.spec.drive_buses}
-            self.estop_frames = {j.node_id: to_message(self.spec.drive.estop(j.node_id)) for j in cfg.joints}
+            self.estop_frames = {j.node_id: self.spec.drive.estop(j.node_id) for j in cfg.joints}
             order = [("recorder", "recorder", None)]
             if self.emulator:
                 order.append(("emulator", "emulator", None))
