@@ -14,8 +14,9 @@ unpacks the payload alone, no CRC, no frame object (`scaling=True, strict=False`
 
 Prints one line per figure, then a JSON object: `us_per_call.<name>` (ours),
 `cantools_us_per_call.<name>` and `x_cantools.<name>` where there is a reference, and the
-parts (`crc8_j1850 over 20 bytes`; `can.Message(...)`, python-can's constructor, which a
-runner calls once a frame it sends, `hil.transport.bus.to_message`).
+parts (`crc8_j1850 over 20 bytes`; `can.Message(...)`, python-can's constructor, which the
+transport's edge calls once a frame on an interface other than udp, `hil.transport.bus.to_message`
+and `from_message`; `benchmarks/transport.py` measures the udp path, which makes none).
 """
 
 from __future__ import annotations
