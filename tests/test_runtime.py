@@ -6,7 +6,8 @@ import time
 
 import can
 
-from hil.runtime.lifecycle import drain, is_fresh
+from hil.protocol.frame import Frame
+from hil.runtime.lifecycle import BusGroup, drain, is_fresh
 
 
 def _pair(channel: str) -> tuple[can.BusABC, can.BusABC]:
@@ -31,6 +32,32 @@ def test_drain_until_stops_at_the_awaited_frame_and_leaves_the_rest_queued():
 
 def test_a_frame_is_fresh_for_half_a_period():
     now = time.time()
-    assert is_fresh(can.Message(timestamp=now - 0.0002), 0.001)
-    assert not is_fresh(can.Message(timestamp=now - 0.0006), 0.001)  # older: a newer may be queued
-    assert not is_fresh(can.Message(timestamp=0.0), 0.001)  # no receive time: assume a backlog
+    assert is_fresh(Frame(0x100, timestamp=now - 0.0002), 0.001)
+    assert not is_fresh(Frame(0x100, timestamp=now - 0.0006), 0.001)  # older: a newer may be queued
+    assert not is_fresh(Frame(0x100), 0.001)  # no receive time: assume a backlog
+
+
+def test_a_runner_hands_on_frames_and_never_an_error_frame():
+    """What a runner receives from a python-can interface (here its virtual bus) is a Frame;
+    an error frame (a controller's report, its class bits where an ID would be: 0x021 is
+    CAN_ERR_TX_TIMEOUT | CAN_ERR_ACK, and drive node 1's Heartbeat) is skipped, and what is
+    queued behind it still comes, to a poll too."""
+    tx, rx = _pair("hil-test-errors")
+    try:
+        for m in (can.Message(arbitration_id=0x021, is_error_frame=True, data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=0x021, data=b"\x01", is_extended_id=False),
+                  can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=0x009, data=b"\x02", is_extended_id=False, timestamp=5.0)):
+            tx.send(m)
+        got = []
+        assert drain(rx, got.append) == 2
+        assert [type(f) for f in got] == [Frame, Frame] and [bytes(f.data) for f in got] == [b"\x01", b"\x02"]
+        tx.send(can.Message(arbitration_id=0x020, is_error_frame=True, data=bytes(8), is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x020, data=b"\x03", is_extended_id=False))
+        name, f = BusGroup({"drive": rx}).recv(0.0)
+        assert name == "drive" and type(f) is Frame and bytes(f.data) == b"\x03"
+        tx.send(can.Message(arbitration_id=0x020, is_error_frame=True, data=bytes(8), is_extended_id=False))
+        assert BusGroup({"drive": rx}).recv(0.05) is None
+    finally:
+        tx.shutdown()
+        rx.shutdown()

@@ -300,3 +300,27 @@ got = [hex(f.arbitration_id) for f in iter(lambda: recv_frame(rx, 2.0), None)]
 print(" ".join(got))
 """)
     assert out.split() == ["0x101", "0x102"]
+
+
+def test_an_error_frame_on_the_group_is_not_a_frame_for_the_bench():
+    """python-can's udp_multicast carries error frames too (`is_error_frame`); `recv_frame`
+    skips them, with exact-ID filters or none, and a poll still gets the frame behind one."""
+    out = _run_in_netns("""
+import can
+from hil.transport.bus import exact_filters, recv_frame
+kw = dict(interface="hil_udp", channel="239.74.163.59", port=45010)
+tx, plain, exact = can.Bus(**kw), can.Bus(**kw), can.Bus(**kw, can_filters=exact_filters([0x021]))
+tx.send(can.Message(arbitration_id=0x021, is_error_frame=True, data=bytes(8), is_extended_id=False))
+tx.send(can.Message(arbitration_id=0x021, data=b"ok", is_extended_id=False))
+out = []
+for b in (plain, exact):
+    first = recv_frame(b, 5.0)
+    out.append(bytes(first.data).decode())
+    out.append(str(recv_frame(b, 0.1)))
+tx.send(can.Message(arbitration_id=0x021, is_error_frame=True, data=bytes(8), is_extended_id=False))
+tx.send(can.Message(arbitration_id=0x021, data=b"ok", is_extended_id=False))
+import time; time.sleep(0.2)
+out.append(bytes(recv_frame(exact, 0.0).data).decode())  # a poll, past the error frame
+print(" ".join(out))
+""")
+    assert out.split() == ["ok", "None", "ok", "None", "ok"]

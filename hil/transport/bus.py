@@ -59,12 +59,25 @@ def send_frame(bus: can.BusABC, frame: Frame) -> None:
 def recv_frame(bus: can.BusABC, timeout: float | None) -> Frame | None:
     """The bus's next frame as a Frame, waiting up to `timeout`; None if none came. The udp
     backend builds the Frame itself (`LoopbackUdpBus.recv_frame`: no can.Message made); any
-    other interface's message is converted (`from_message`)."""
+    other interface's message is converted (`from_message`). Error frames are skipped: they
+    are a CAN controller's reports, not traffic, and their class bits sit where an ID would
+    (python-can's socketcan receives them whatever the ID filters: CAN_ERR_TX_TIMEOUT | ACK is
+    0x021, drive node 1's Heartbeat), so a core never reads one as data."""
     own = getattr(bus, "recv_frame", None)
-    if own is not None:
-        return own(timeout)
-    msg = bus.recv(timeout=timeout)
-    return None if msg is None else from_message(msg)
+    return own(timeout) if own is not None else recv_converted(bus, timeout)
+
+
+def recv_converted(bus: can.BusABC, timeout: float | None) -> Frame | None:
+    """`recv_frame` through python-can's `recv`: its Message converted, error frames skipped."""
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while True:
+        msg = bus.recv(timeout=timeout)
+        if msg is None:
+            return None
+        if not msg.is_error_frame:
+            return from_message(msg)
+        if deadline is not None:
+            timeout = max(0.0, deadline - time.monotonic())
 
 
 def udp_group(bus: str) -> str:

@@ -254,20 +254,21 @@ class LoopbackUdpBus(BusABC):
         """`recv`, as the bench's Frame (`hil.transport.bus.recv_frame`), built from the datagram
         with no can.Message in between. Masked (not exact-ID) filters: through `recv`."""
         if self._exact is None and self._filters:
-            from hil.transport.bus import from_message
+            from hil.transport.bus import recv_converted
 
-            m = self.recv(timeout)
-            return None if m is None else from_message(m)
+            return recv_converted(self, timeout)
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             d = self._next(timeout)
-            if d is not None:
+            if d is not None and not d[b"is_error_frame"]:  # an error frame: see `hil.transport.bus.recv_frame`
                 return Frame(d[b"arbitration_id"], d[b"data"], d[b"is_extended_id"], d[b"is_fd"],
                              d[b"bitrate_switch"], d[b"is_remote_frame"], d[b"dlc"], d[b"timestamp"])
             if deadline is not None:
                 timeout = deadline - time.monotonic()
                 if timeout <= 0:
-                    return None
+                    if d is None:
+                        return None
+                    timeout = 0.0  # past an error frame: what is queued behind it still comes
 
     def recv_frames(self, limit: int) -> list[RawFrame]:
         """Up to `limit` queued frames, without blocking, as (receive time ns, arbitration_id,
