@@ -350,12 +350,12 @@ def release(rb: ResolvedBus) -> None:
 
 
 def listen(buses: dict[str, can.BusABC], seconds: float = LISTEN_S,
-           allow: dict[str, set[int]] | None = None) -> dict[str, can.Message]:
+           allow: dict[str, set[int]] | None = None) -> dict[str, Frame]:
     """Listen on open buses together for `seconds`: the first frame heard on each, but for the
     ids `allow`ed on it (a bus that is quiet is left out). A bench's own nodes are not started
     yet, so a frame is someone else's."""
     allow = allow or {}
-    heard: dict[str, can.Message] = {}
+    heard: dict[str, Frame] = {}
     deadline = time.monotonic() + seconds
     while len(heard) < len(buses):
         left = deadline - time.monotonic()
@@ -364,11 +364,11 @@ def listen(buses: dict[str, can.BusABC], seconds: float = LISTEN_S,
         quiet = [n for n in buses if n not in heard]
         step = min(left, 0.01) if len(quiet) > 1 else left
         for name in quiet:
-            msg = buses[name].recv(timeout=step)
+            msg = recv_frame(buses[name], step)  # an error frame is no one's traffic
             if msg is not None and msg.arbitration_id not in allow.get(name, ()):
                 heard[name] = msg
     return heard
 
 
-def heard_message(rb: ResolvedBus, msg: can.Message, seconds: float = LISTEN_S) -> str:
+def heard_message(rb: ResolvedBus, msg: Frame, seconds: float = LISTEN_S) -> str:
     return busy_message(rb, f"heard frame 0x{msg.arbitration_id:X} within {seconds:g} s before starting")
