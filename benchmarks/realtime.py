@@ -9,8 +9,8 @@ deadline k+1.
 
 - The bench: `hil up SCENARIO --bus udp --duration S` (realtime, 3 joints, recorder on). Its
   work is done when every joint's AccRef(k) is on the bus (the servos need it for cycle k+1).
-- The bare chain: the same six processes, buses and hops on the same udp backend, doing no
-  other work (no codec, no models, no DOB): at each absolute 1 ms deadline the emulator sends
+- The bare chain: the same six processes, buses and hops on the same udp backend and the
+  same edge of it (`send_frame`, `recv_frame`), doing no other work (no codec, no models, no DOB): at each absolute 1 ms deadline the emulator sends
   3 encoder frames, each on its joint's drive bus (paper-fig15: joints 0, 1 on `drive`, 2 on
   `drive1`), each servo answers with a JointState and a torque frame, the controller sends 3
   AccRefs (and its monitoring frame) after the last JointState, the emulator sends its ground
