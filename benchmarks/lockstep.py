@@ -3,16 +3,16 @@
 
     python benchmarks/lockstep.py [--duration S] [--repeat N] [--rt]
 
-The bench: `hil up paper-fig15 --lockstep --bus udp` with 3 joints and the recorder on;
-its rate is taken from the log (SimTick timestamps on the sim channel, first to last), so
-process start-up is not counted. The bare chain: the same processes, buses, hops, frames
-per cycle and kernel filters on the same udp backend, doing no computation (no DBC codec,
-no DOB, no dynamics, a receive-only recorder), its frames through the bench's own edge of
-the transport (`hil.transport.bus.send_frame`, `recv_frame`). Its buses are the bench's (`layout`): the
-control bus, each drive bus a joint is on (paper-fig15: joints 0 and 1 on `drive`, joint 2
-on `drive1`) and the sim channel, where the emulator's ground truth goes. Runs alternate,
-bench and bare, so both see the same machine load. Runs inside a private network namespace
-where `unshare -n` works.
+The bench: `hil up paper-fig15 --lockstep --bus udp` with 3 joints and the recorder on; its
+rate is taken from the log (SimTick timestamps on the sim channel, first to last), so
+process start-up is not counted. The bare chain: the same processes, buses, hops, frames per
+cycle and kernel filters on the same udp backend, doing no computation (no DBC codec, no
+DOB, no dynamics, a receive-only recorder), its frames through the bench's own edge of the
+transport (`hil.transport.bus.send_frame`, `recv_frame`). Its buses are the bench's
+(`layout`): the control bus, each drive bus a joint is on (paper-fig15: joints 0 and 1 on
+`drive`, joint 2 on `drive1`) and the sim channel, where the emulator's ground truth goes.
+Runs alternate, bench and bare, so both see the same machine load. Runs inside a private
+network namespace where `unshare -n` works.
 
 With --rt the bench runs with `hil up --rt` and every bare-chain process gets the same
 scheduling as its bench counterpart (SCHED_FIFO at the role's priority, where permitted).

@@ -10,14 +10,15 @@ deadline k+1.
 - The bench: `hil up SCENARIO --bus udp --duration S` (realtime, 3 joints, recorder on). Its
   work is done when every joint's AccRef(k) is on the bus (the servos need it for cycle k+1).
 - The bare chain: the same six processes, buses and hops on the same udp backend and the
-  same edge of it (`send_frame`, `recv_frame`), doing no other work (no codec, no models, no DOB): at each absolute 1 ms deadline the emulator sends
-  3 encoder frames, each on its joint's drive bus (paper-fig15: joints 0, 1 on `drive`, 2 on
-  `drive1`), each servo answers with a JointState and a torque frame, the controller sends 3
-  AccRefs (and its monitoring frame) after the last JointState, the emulator sends its ground
-  truth on the sim channel at mid-period and collects the torques from every drive bus, a
-  receive-only recorder polls every bus (control, the drive buses, sim) as the bench's does.
-  The frames carry the cycle number; the misses come from the bare recorder's kernel receive
-  times, as the bench's come from its log.
+  same edge of it (`send_frame`, `recv_frame`), doing no other work (no codec, no models, no
+  DOB): at each absolute 1 ms deadline the emulator sends 3 encoder frames, each on its
+  joint's drive bus (paper-fig15: joints 0, 1 on `drive`, 2 on `drive1`), each servo answers
+  with a JointState and a torque frame, the controller sends 3 AccRefs (and its monitoring
+  frame) after the last JointState, the emulator sends its ground truth on the sim channel
+  at mid-period and collects the torques from every drive bus, a receive-only recorder polls
+  every bus (control, the drive buses, sim) as the bench's does. The frames carry the cycle
+  number; the misses come from the bare recorder's kernel receive times, as the bench's come
+  from its log.
 - With `--designs`: the bare chain of designs with fewer processes, in the same repeat, each
   the floor its design would have: the servos in one process (`servos-in-one`, 4 processes),
   the recorder inside the emulator, reading every bus in the calm part of each period
