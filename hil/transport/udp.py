@@ -211,9 +211,12 @@ class LoopbackUdpBus(BusABC):
             return None
         return d
 
-    def _next(self, timeout: float | None) -> dict | None:
-        """The next datagram that passes the exact-ID filter (`_read`'s dict, its receive time in s
-        under b"timestamp"); None by `timeout`, or sooner when only others' frames came."""
+    def _next(self, timeout: float | None, skip_errors: bool = False) -> dict | None:
+        """The next datagram that passes the exact-ID filter (and, with `skip_errors`, is not an
+        error frame): `_read`'s dict, its receive time in s under b"timestamp"; None by `timeout`.
+        What it passes over (our own frames, others' ids, what is not a frame) is as if not
+        received: the wait goes on to its deadline."""
+        deadline = time.monotonic() + timeout if timeout else None  # a poll (0.0) needs none
         while True:
             # a frame already queued is taken without a select(): one syscall, not two
             try:
@@ -221,17 +224,17 @@ class LoopbackUdpBus(BusABC):
             except BlockingIOError:
                 if timeout == 0.0:
                     return None  # a poll: no select() to learn what recvmsg just said
-                if timeout is not None:
-                    ready, _, _ = select.select([self._rx], [], [], timeout)
-                    if not ready:
+                if deadline is not None:
+                    left = deadline - time.monotonic()
+                    if left <= 0 or not select.select([self._rx], [], [], left)[0]:
                         return None
                 d = self._read(block=True)
             if d is None:
-                timeout = 0.0 if timeout is not None else None
                 continue
             exact = self._exact
             if exact is not None and (d[b"arbitration_id"], d[b"is_extended_id"]) not in exact:
-                timeout = 0.0 if timeout is not None else None  # filtered out: as if not received
+                continue
+            if skip_errors and d[b"is_error_frame"]:  # see `hil.transport.bus.recv_frame`
                 continue
             t_ns = d[b"t_ns"]
             if t_ns is not None:
@@ -257,18 +260,9 @@ class LoopbackUdpBus(BusABC):
             from hil.transport.bus import recv_converted
 
             return recv_converted(self, timeout)
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            d = self._next(timeout)
-            if d is not None and not d[b"is_error_frame"]:  # an error frame: see `hil.transport.bus.recv_frame`
-                return Frame(d[b"arbitration_id"], d[b"data"], d[b"is_extended_id"], d[b"is_fd"],
-                             d[b"bitrate_switch"], d[b"is_remote_frame"], d[b"dlc"], d[b"timestamp"])
-            if deadline is not None:
-                timeout = deadline - time.monotonic()
-                if timeout <= 0:
-                    if d is None:
-                        return None
-                    timeout = 0.0  # past an error frame: what is queued behind it still comes
+        d = self._next(timeout, skip_errors=True)
+        return None if d is None else Frame(d[b"arbitration_id"], d[b"data"], d[b"is_extended_id"], d[b"is_fd"],
+                                            d[b"bitrate_switch"], d[b"is_remote_frame"], d[b"dlc"], d[b"timestamp"])
 
     def recv_frames(self, limit: int) -> list[RawFrame]:
         """Up to `limit` queued frames, without blocking, as (receive time ns, arbitration_id,
