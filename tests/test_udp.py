@@ -319,7 +319,7 @@ for b in (plain, exact):
     out.append(str(recv_frame(b, 0.1)))
 tx.send(can.Message(arbitration_id=0x021, is_error_frame=True, data=bytes(8), is_extended_id=False))
 tx.send(can.Message(arbitration_id=0x021, data=b"ok", is_extended_id=False))
-import time; time.sleep(0.2)
+recv_frame(plain, 30.0)  # in order to every socket of the group: once plain has both, so has exact
 out.append(bytes(recv_frame(exact, 0.0).data).decode())  # a poll, past the error frame
 print(" ".join(out))
 """)
