@@ -127,7 +127,7 @@ def _rt(role, rt):
 
 def _bare_emulator(cycles, ready, go, result, rt):
     """Each cycle: the 3 encoder frames, each on its joint's drive bus; every torque frame, from
-    whichever drive bus (`BusGroup.recv`, as the bench's emulator waits); the truth on the sim channel.
+    whichever drive bus (`BusGroup.recv_frame`, as the bench's emulator waits); the truth on the sim channel.
     On the control bus it hears only the recorder, as the bench's."""
     from hil.runtime.lifecycle import BusGroup
 
@@ -145,7 +145,7 @@ def _bare_emulator(cycles, ready, go, result, rt):
             send_frame(drives[lay.drive[j]], _msg((j << 5) | ENC, 8, fd=False))
         got = 0
         while got < N_JOINTS:
-            if rx.recv(2.0) is None:
+            if rx.recv_frame(2.0) is None:
                 raise SystemExit("bare emulator: timeout")
             got += 1
         send_frame(sim, _msg(TRUTH, 64))
@@ -181,7 +181,7 @@ def _bare_controller(cycles, ready, go, rt):
     go.wait()
     for _k in range(cycles):
         for _j in range(N_JOINTS):
-            if rx.recv(2.0) is None:
+            if rx.recv_frame(2.0) is None:
                 raise SystemExit("bare controller: timeout")
         for j in range(N_JOINTS):
             send_frame(buses[lay.control[j]], _msg(ACC + j, 8))

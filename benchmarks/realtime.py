@@ -222,7 +222,7 @@ def _k(msg: Frame) -> int:
 
 
 def _fresh(msg: Frame) -> bool:
-    """`hil.runtime.lifecycle.is_fresh`: received less than half a period ago."""
+    """`hil.runtime.contract.fresh`, on the wall clock: received less than half a period ago."""
     return msg.timestamp > 0 and time.time() - msg.timestamp < 0.5 * T
 
 
@@ -277,7 +277,7 @@ def _rt_emulator(cycles, busy, ready, go, out, rt, record_to=None):
         cutoff = t0 + (k + 1 - LATE_MARGIN) * T
         while got < N_JOINTS:
             left = cutoff - clock.now()
-            one = rx.recv(left) if left > 0 else None
+            one = rx.recv_frame(left) if left > 0 else None
             if one is None:
                 late += 1  # the bench holds the previous setpoint of a late axis
                 break
@@ -330,7 +330,7 @@ def _rt_controller(ready, stop, rt):
     ready.release()
     latest, sent = [-1] * N_JOINTS, -1
     while True:
-        one = rx.recv(0.01)
+        one = rx.recv_frame(0.01)
         if one is None:
             if stop.is_set():
                 return
@@ -418,7 +418,7 @@ def _rt_servos(ready, stop, rt):
     rx = BusGroup(drives)
     ready.release()
     while True:
-        one = rx.recv(0.05)
+        one = rx.recv_frame(0.05)
         if one is None:
             if stop.is_set():
                 return

@@ -11,7 +11,9 @@ from hil.controller.core import ControllerCore
 from hil.emulator.core import EmulatorCore
 from hil.errors import NodeFault
 from hil.logfile import events as ev
-from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
+from hil.protocol.codec import NODE_CONTROLLER, NODE_RECORDER, NodeRole, NodeState
+from hil.protocol.counters import STATUS_PERIOD_S
+from hil.runtime.contract import Take, Wait
 from hil.runtime.spec import BenchSpec
 from hil.servo.core import ServoCore, Stage
 
@@ -130,6 +132,36 @@ def test_servo_realtime_holds_after_stale_cycles_without_acc_ref():
     assert holding[-1] == 1 and holding[0] == 0
 
 
+def test_servo_says_how_to_wait_for_each_input_it_needs():
+    """`wait(now)`: what the servo needs next, for the runner to wait on (`Node.serve`)."""
+    sp = spec()
+    s = ServoCore(sp, 0)
+    assert s.wait(0.0).on == ("control",)  # the controller's heartbeat
+    s, t = running_servo(sp)
+    assert s.wait(t).on == ("drive",) and not s.wait(t).take  # the next sample
+    feed(s, "drive", encoder(sp, 0), t + T)
+    s.on_frame("drive", encoder(sp, 0))
+    w = s.wait(t + 2 * T)  # lockstep, sample 1 in: the reference of cycle 0 on the control bus
+    assert w.on == ("control",) and w.until == s.next_wakeup() and not w.take
+    s.poll(t + 2 * T)
+    assert s.wait(t + 2 * T).until == pytest.approx(t + 2 * T + sp.cfg.runtime.loss_timeout_s)  # until lost
+    s.on_frame("control", sp.control.acc_ref(0, 5.0, counter=0))
+    assert s.wait(t + 2 * T) == ((), None, ())  # all in: poll now
+
+
+def test_servo_realtime_takes_the_queued_references_and_after_a_stall_the_drive_backlog():
+    sp = spec(lockstep=False)
+    s, t = running_servo(sp)
+    enc = encoder(sp, 0)
+    enc.timestamp = t + T
+    s.on_frame("drive", enc)
+    w = s.wait(t + T + 0.1 * T)  # a fresh sample: no wait, only the references already queued
+    assert [x.bus for x in w.take] == ["control"] and not w.on
+    assert w.take[0].enough() is False  # until the reference of k-1 is in
+    w = s.wait(t + T + 0.6 * T)  # read half a period after it came: a backlog may be behind it
+    assert [x.bus for x in w.take] == ["drive", "control"] and w.take[0].enough is None
+
+
 def test_servo_counts_a_corrupt_acc_ref_and_never_applies_it():
     sp = spec()
     s, t = running_servo(sp)
@@ -206,6 +238,20 @@ def test_controller_realtime_runs_at_half_a_period_with_the_late_joint_stale():
     assert acc == ["AccRef_J0", "AccRef_J1"] and c.stale == 1  # joint 2 never heard from: none
 
 
+def test_controller_waits_on_every_control_bus_and_takes_a_late_backlog_in_realtime():
+    sp = spec(lockstep=False)
+    c = ControllerCore(sp)
+    c.poll(0.0)
+    assert c.wait(0.0).on == tuple(sp.control_buses) and c.wait(0.0).until == pytest.approx(STATUS_PERIOD_S)
+    feed(c, "control", joint_state(sp, 0, 0), 1e-3)
+    c.on_frame("control", joint_state(sp, 1, 0))  # stamped 0, read at 1 ms: late
+    assert [x.bus for x in c.wait(1e-3).take] == list(sp.control_buses)
+    c.poll(1e-3)
+    assert not c.wait(1e-3).take  # taken: the next wait is on the buses again
+    c.begin_stop(2e-3)
+    assert c.done  # a stop signal ends the controller at once (each servo holds on its own)
+
+
 # ------------------------------------------------------------------------- emulator
 def arm(sp, emu, now):
     dc = sp.drive
@@ -229,6 +275,31 @@ def test_emulator_lockstep_samples_once_every_armed_axis_answered():
     feed(emu, "drive", sp.drive.set_input_torque(sp.cfg.joints[-1].node_id, 0.1), 0.002)
     out = [n for n, _ in decoded(sp.drive, [f for f in emu.take() if f[0] == "drive"])]
     assert emu.k == 1 and out.count("Axis0_Get_Encoder_Estimates") == 1
+
+
+def test_emulator_lockstep_says_how_to_wait_at_each_step_of_a_cycle_and_of_the_flow_control():
+    sp = spec()
+    emu = EmulatorCore(sp)
+    emu.flow_window = 400  # as the process runner sets it
+    for j in sp.cfg.joints:  # armed, as the runner's bring-up hands the commands over
+        for m in (sp.drive.set_controller_mode(j.node_id, ControlMode.TORQUE_CONTROL, 1),
+                  sp.drive.set_axis_state(j.node_id, AxisState.CLOSED_LOOP_CONTROL)):
+            emu.on_frame("drive", m)
+    assert emu.bring_up(0.0) and emu.wait(0.0) == Wait()  # the first sample is due: no wait
+    emu.poll(0.0)  # held at the first checkpoint
+    assert emu.at_checkpoint and emu.wait(0.0).take == (Take("control"),)  # the recorder's status first
+    emu.poll(0.0)
+    assert emu.sampled and emu.wait(0.0) == Wait(("drive",), emu.next_wakeup())  # the torques
+    late = emu.next_wakeup()
+    assert emu.wait(late).take == (Take("drive"),)  # the timeout due: what is queued first
+    emu.recorder_cycle, emu.k, emu.sampled = 0, 500, False  # 500 cycles ahead of the recorder
+    emu.poll(0.1)
+    assert emu.wait(0.1) == Wait((), None, (Take("control"),))  # a checkpoint
+    emu.poll(0.1)
+    assert emu.waiting_recorder and emu.wait(0.1).on == ("control",)
+    emu.on_frame("control", sp.control.node_status(NODE_RECORDER, NodeRole.RECORDER, NodeState.RUN, 450, 0, 0, 1))
+    emu.poll(0.1)
+    assert not emu.waiting_recorder and emu.sampled
 
 
 def test_emulator_latches_a_command_that_follows_the_periods_torque():

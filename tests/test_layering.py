@@ -201,8 +201,7 @@ RUNNERS = ["hil/runtime/lifecycle.py", "hil/servo/node.py", "hil/controller/node
 @pytest.mark.parametrize("rel", RUNNERS)
 def test_a_runner_receives_frames_only_through_the_transport_edge(rel):
     """A runner that feeds a core never calls a bus's own `recv` (python-can's Message): it
-    receives through `hil.transport.bus.recv_frame`, or a `BusGroup` that does."""
+    receives through `hil.transport.bus.recv_frame`, or a `BusGroup`'s `recv_frame`."""
     calls = [n for n in ast.walk(ast.parse((ROOT / rel).read_text()))
-             if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "recv"
-             and not (isinstance(n.func.value, ast.Attribute) and n.func.value.attr in ("rx", "drives"))]
+             if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "recv"]
     assert not calls, f"{rel}:{calls[0].lineno} calls a bus's recv: use recv_frame"

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import io
 import time
 
 import can
 
 from hil.protocol.frame import Frame
-from hil.runtime.lifecycle import BusGroup, drain, is_fresh
+from hil.runtime.contract import Take, Wait, fresh
+from hil.runtime.lifecycle import STOP_POLL_S, BusGroup, Node, Status, StopFlag, drain
 
 
 def _pair(channel: str) -> tuple[can.BusABC, can.BusABC]:
@@ -31,10 +33,90 @@ def test_drain_until_stops_at_the_awaited_frame_and_leaves_the_rest_queued():
 
 
 def test_a_frame_is_fresh_for_half_a_period():
-    now = time.time()
-    assert is_fresh(Frame(0x100, timestamp=now - 0.0002), 0.001)
-    assert not is_fresh(Frame(0x100, timestamp=now - 0.0006), 0.001)  # older: a newer may be queued
-    assert not is_fresh(Frame(0x100), 0.001)  # no receive time: assume a backlog
+    assert fresh(1.0 - 0.0002, 1.0, 0.001)
+    assert not fresh(1.0 - 0.0006, 1.0, 0.001)  # older: a newer may be queued behind it
+
+
+class Scripted:
+    """A core whose successive `wait`s are scripted, and which logs what its runner hands it,
+    in order; done once the script is played."""
+
+    name, subscriptions, k, send_now = "scripted", {}, 0, None
+
+    def __init__(self, waits):
+        self.waits, self.log, self.events, self.done = list(waits), [], [], False
+
+    def wait(self, now):
+        return self.waits.pop(0)
+
+    def on_frame(self, bus, msg):
+        self.log.append((bus, bytes(msg.data), msg.timestamp))
+
+    def poll(self, now):
+        self.log.append(("poll", now))
+        self.done = not self.waits
+
+    def begin_stop(self, now):
+        self.log.append(("stop",))
+        self.done = True
+
+    def take(self):
+        return []
+
+    def status(self):
+        return {}
+
+
+def _node() -> Node:
+    return Node(status=Status("n", io.StringIO()), stop=StopFlag(install=False))
+
+
+def test_the_generic_runner_waits_takes_and_polls_as_the_core_asks():
+    """`Node.serve`: a frame on a bus the core waits on is handed over with its arrival on the
+    node's clock; what the core then asks to take is taken (all of it, or until `enough`),
+    before the poll; a wait with no bus sleeps to its deadline; an empty Wait polls at once."""
+    (ta, ra), (tb, rb) = _pair("hil-test-serve-a"), _pair("hil-test-serve-b")
+    node = _node()
+    t0 = node.clock.now()
+    try:
+        for i in range(3):
+            tb.send(can.Message(arbitration_id=0x200 + i, data=[i], is_extended_id=False))
+        ta.send(can.Message(arbitration_id=0x100, data=b"a", is_extended_id=False))
+        core = Scripted([Wait(("a",), node.clock.now() + 5.0),  # a frame: then asked again
+                         Wait(take=(Take("b", lambda: core.log[-1][1] == b"\x01"),)),
+                         Wait(take=(Take("b"),)),
+                         Wait(until=node.clock.now() + 0.03),  # sleeps (in turns of STOP_POLL_S)
+                         Wait()])
+        node.serve(core, {"a": ra, "b": rb})
+        kinds = [e[0] if e[0] == "poll" else (e[0], e[1]) for e in core.log]
+        assert kinds == [("a", b"a"), ("b", b"\x00"), ("b", b"\x01"), "poll",
+                         ("b", b"\x02"), "poll", "poll", "poll"]
+        assert t0 <= core.log[0][2] <= core.log[3][1]  # the frame's arrival, on the node's clock
+        assert core.log[-2][1] - core.log[-3][1] >= STOP_POLL_S and core.log[-1][1] - core.log[-2][1] < STOP_POLL_S
+    finally:
+        for b in (ta, ra, tb, rb):
+            b.shutdown()
+
+
+def test_the_generic_runner_begins_a_controlled_stop_and_a_second_signal_ends_it():
+    node = _node()
+    node.stop.set()
+    node.stop.count = 1
+    core = Scripted([Wait(until=node.clock.now() + 60.0)])
+    node.serve(core, {})
+    assert core.log == [("stop",)]
+    node.stop.count = 2  # a second signal: out at once, the core's stop not waited for
+    core = Scripted([Wait(until=node.clock.now() + 60.0)])
+    node.serve(core, {})
+    assert core.log == []
+
+
+def test_a_frame_arrives_on_the_nodes_clock():
+    node = _node()
+    now = node.clock.now()
+    assert abs(node.arrival(Frame(0x1, timestamp=time.time() - 0.5)).timestamp - (now - 0.5)) < 0.05
+    assert node.arrival(Frame(0x1)).timestamp >= now  # unstamped: taken as arriving now
+    assert node.arrival(Frame(0x1, timestamp=time.time() + 5)).timestamp <= node.clock.now()  # never later than read
 
 
 def test_a_runner_hands_on_frames_and_never_an_error_frame():
@@ -54,10 +136,10 @@ def test_a_runner_hands_on_frames_and_never_an_error_frame():
         assert [type(f) for f in got] == [Frame, Frame] and [bytes(f.data) for f in got] == [b"\x01", b"\x02"]
         tx.send(can.Message(arbitration_id=0x020, is_error_frame=True, data=bytes(8), is_extended_id=False))
         tx.send(can.Message(arbitration_id=0x020, data=b"\x03", is_extended_id=False))
-        name, f = BusGroup({"drive": rx}).recv(0.0)
+        name, f = BusGroup({"drive": rx}).recv_frame(0.0)
         assert name == "drive" and type(f) is Frame and bytes(f.data) == b"\x03"
         tx.send(can.Message(arbitration_id=0x020, is_error_frame=True, data=bytes(8), is_extended_id=False))
-        assert BusGroup({"drive": rx}).recv(0.05) is None
+        assert BusGroup({"drive": rx}).recv_frame(0.05) is None
     finally:
         tx.shutdown()
         rx.shutdown()

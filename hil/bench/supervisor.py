@@ -290,7 +290,7 @@ class Supervisor:
         deadline = time.monotonic() + self.spec.cfg.runtime.drive_timeout_s
         try:
             while seen != set(want.values()) and time.monotonic() < deadline and not self._stop_requested:
-                got = rx.recv(0.05)
+                got = rx.recv_frame(0.05)
                 if got is not None and (got[0], got[1].arbitration_id) in want:
                     seen.add(want[got[0], got[1].arbitration_id])
                 self._pump(0.0)

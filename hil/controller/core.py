@@ -26,6 +26,7 @@ from hil.logfile.events import Event, Resynced, Singularity, SingularityCleared
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
 from hil.protocol.counters import STATUS_PERIOD_S, ahead, behind, counter, status_due
 from hil.protocol.frame import Frame
+from hil.runtime.contract import Take, Wait, fresh
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
@@ -55,6 +56,11 @@ class ControllerCore(Outbox):
         self.kj = [-1] * self.n  # its full cycle, unwrapped
         self.k = -1  # the last cycle computed
         self.started = False  # a JointState has arrived: the run is on
+        self.stopped = False  # a stop signal: the run ends at once (each servo holds on its own)
+        self.t_rx = 0.0  # receive time of the last JointState (the runner's clock)
+        self.rx_new = False  # one arrived since the last poll
+        self._rx = tuple(self.buses)
+        self._take_all = Wait(take=tuple(Take(b) for b in self.buses))
         self.t_hb = -float("inf")
         self.t_wait: float | None = None
         self.cutoff: float | None = None  # realtime: the gathering of cycle `target` ends then
@@ -68,7 +74,18 @@ class ControllerCore(Outbox):
 
     @property
     def done(self) -> bool:
-        return self.k >= self.last
+        return self.stopped or self.k >= self.last
+
+    def begin_stop(self, now: float) -> None:
+        self.stopped = True
+
+    def wait(self, now: float) -> Wait:
+        """How the runner waits before the next poll: for the next JointState on any control
+        bus, by the next wakeup; in realtime, when the one just in came late (we are late),
+        first every one queued, so the cycle runs on the newest."""
+        if self.rx_new and not self.lockstep and not fresh(self.t_rx, now, self.T):
+            return self._take_all
+        return Wait(self._rx, self.next_wakeup())
 
     def _heartbeat(self, cycle: int) -> None:
         self.hb_counter += 1
@@ -92,7 +109,8 @@ class ControllerCore(Outbox):
             return
         self.kj[j] = c if self.kj[j] < 0 else self.kj[j] + ahead(c, self.kj[j])
         self.q[j], self.qd[j], self.counter[j] = sig["Q"], sig["Qd"], c
-        self.started = True
+        self.started = self.rx_new = True
+        self.t_rx = msg.timestamp
 
     def next_wakeup(self) -> float | None:
         if self.done:
@@ -107,6 +125,7 @@ class ControllerCore(Outbox):
 
     def poll(self, now: float) -> None:
         """Act on what has come in. Call it after every frame, and at `next_wakeup()`."""
+        self.rx_new = False
         if self.done:
             return
         if not self.started:
@@ -166,5 +185,5 @@ class ControllerCore(Outbox):
 
     def status(self) -> dict:
         return {"state": "done" if self.done else ("run" if self.started else "waiting"),
-                "cycle": self.k + 1 if not self.done else self.cfg.cycles, "stale": self.stale,
+                "cycle": self.k + 1 if self.k < self.last else self.cfg.cycles, "stale": self.stale,
                 "corrupt": self.corrupt, "missed": self.missed}

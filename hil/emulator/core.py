@@ -40,6 +40,7 @@ from hil.protocol.cansimple import command_of
 from hil.protocol.codec import CAN_CLASSIC_MAX, NODE_RECORDER
 from hil.protocol.counters import counter
 from hil.protocol.frame import Frame
+from hil.runtime.contract import Take, Wait
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import SIM_BUS, BenchSpec
 
@@ -88,6 +89,7 @@ class EmulatorCore(Outbox):
         self.collecting = False  # realtime: past mid-period (truth sent), collecting until the cutoff
         self.t0: float | None = None  # realtime: sample k is due at t0 + k T (`start`)
         self.finished = False  # every cycle run and its truth sent
+        self.stopped = False  # a stop signal: the cycles end (the runner answers what is queued)
         self.t_hb = -float("inf")
         self.t_start: float | None = None
         self.t_wait = 0.0
@@ -109,6 +111,10 @@ class EmulatorCore(Outbox):
         self.drive_errors = sorted(((f.joint, f.start_cycle(T), f.error) for f in cfg.faults
                                     if f.kind == "drive_error"), key=lambda e: e[1])
         self._held: dict[int, tuple[float, float]] = {}
+        drives = tuple(b for b in self.subscriptions if b != "control")
+        self._on_drives, self._on_control = drives, ("control",)
+        self._take_drives = Wait(take=tuple(Take(b) for b in drives))
+        self._take_control = Wait(take=(Take("control"),))
         Outbox.__init__(self)
         self.events: list[Event] = []
 
@@ -334,6 +340,30 @@ class EmulatorCore(Outbox):
         if now >= self.cutoff():
             return True
         return any(e is not None and now >= e for e in (a.watchdog_expiry() for a in self.axes))
+
+    # ------------------------------------------------------------- lockstep
+    @property
+    def done(self) -> bool:
+        return self.finished or self.stopped
+
+    def begin_stop(self, now: float) -> None:
+        self.stopped = True
+
+    def wait(self, now: float) -> Wait:
+        """Lockstep, the cycles running: how the runner waits before the next poll. For the
+        torques on the drive buses; at a checkpoint, and while the recorder trails, for its
+        NodeStatus on the control bus (flow control, `_flow_blocked`); none before a sample
+        that is due. Whenever a timeout is due (`behind`), first every frame already queued
+        on the bus awaited."""
+        if self.behind(now):
+            return self._take_control if self.waiting_recorder else self._take_drives
+        if self.at_checkpoint:
+            return self._take_control
+        if self.waiting_recorder:
+            return Wait(self._on_control, self.next_wakeup())
+        if not self.sampled:
+            return Wait()  # the next sample is due (the first, or one the flow control held)
+        return Wait(self._on_drives, self.next_wakeup())
 
     # ------------------------------------------------------------- realtime
     def start(self, now: float) -> None:

@@ -17,14 +17,12 @@ from __future__ import annotations
 import time
 
 from hil.emulator.core import EmulatorCore
-from hil.runtime.lifecycle import BusGroup, Node, drain
+from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 from hil.runtime.spec import SIM_BUS, BenchSpec
-from hil.transport.bus import open_for, open_send_only, recv_frame
+from hil.transport.bus import open_for, open_send_only
 
 RECORDER_WINDOW = 400  # lockstep: cycles the emulator may run ahead of the recorder
-POLL_S = 0.05
-STAMP_WINDOW_S = 60.0  # a receive time further back than this is on another clock: taken as now
 
 
 class EmulatorNode(Node):
@@ -52,23 +50,15 @@ class EmulatorNode(Node):
         self.flush(self.core, self.bus)
 
     def _take(self, bus: str, msg) -> None:
-        """Hand a received frame to the core with its arrival time on this node's clock. The
-        kernel stamps it on the wall clock as it arrives (python-can's `timestamp`); a frame
-        the transport left unstamped, or stamped on another clock, counts as arriving now."""
-        now = self.clock.now()
-        t = msg.timestamp - time.time() + now
-        msg.timestamp = min(t, now) if t > now - STAMP_WINDOW_S else now
-        self.core.on_frame(bus, msg)
-
-    def _feed_control(self, msg) -> None:
-        self._take("control", msg)
+        """Hand a received frame to the core with its arrival time on this node's clock."""
+        self.core.on_frame(bus, self.arrival(msg))
 
     def _drain_drives(self) -> None:
         self.drives.drain(self._take)
 
     def _recv_drive(self, timeout: float) -> None:
         """Wait up to `timeout` for a frame on any drive bus, and hand it over."""
-        got = self.drives.recv(timeout)
+        got = self.drives.recv_frame(timeout)
         if got is not None:
             self._take(*got)
 
@@ -89,10 +79,9 @@ class EmulatorNode(Node):
 
     def run(self) -> None:
         if self.spec.lockstep:
-            self._run_lockstep()
+            self.serve(self.core, self.bus)
         else:
             self._run_realtime()
-        self.status.beat(force=True, **self.core.status())
         if self.serve_after:  # the servos' IDLE at stop still comes, and is answered
             self._serve_idle()
         # stopped: what is already on the bus (the servos' IDLE at their stop, maybe unread while
@@ -108,31 +97,6 @@ class EmulatorNode(Node):
             self._recv_drive(0.01)
             core.serve(self.clock.now())
             self._flush()
-            self.status.beat(**core.status())
-
-    def _run_lockstep(self) -> None:
-        core = self.core
-        control = self.bus["control"]
-        while not self.stop and not core.finished:
-            now = self.clock.now()
-            if core.behind(now):  # a timeout is due: first what came meanwhile (it may have stalled)
-                if core.waiting_recorder:
-                    drain(control, self._feed_control)
-                else:
-                    self._drain_drives()
-            core.poll(now)
-            self._flush()
-            if core.finished:
-                break
-            if core.at_checkpoint:
-                drain(control, self._feed_control)
-                continue
-            if core.waiting_recorder:
-                msg = recv_frame(control, POLL_S)
-                if msg is not None:
-                    self._feed_control(msg)
-            else:
-                self._recv_drive(POLL_S)
             self.status.beat(**core.status())
 
     def _run_realtime(self) -> None:
@@ -179,3 +143,4 @@ class EmulatorNode(Node):
         if not core.finished:
             core.finish()
         self._flush()
+        self.status.beat(force=True, **core.status())

@@ -5,12 +5,39 @@ points and each role's `done`/`finished`."""
 
 from __future__ import annotations
 
-from typing import Callable, Protocol, runtime_checkable
+from typing import Callable, NamedTuple, Protocol, runtime_checkable
 
 from hil.logfile.events import Event  # what a core reports: one class a kind of event
 from hil.protocol.frame import Frame  # what it hears and sends (`hil.transport.bus` converts at the edge)
 
 Outgoing = tuple[str, Frame]  # (bus name, frame), as a core sends it
+
+
+class Take(NamedTuple):
+    """Every frame already queued on `bus`, handed over without blocking; with `enough`, only
+    until it holds (the frame a core needs was the last one queued: no empty read after it)."""
+
+    bus: str
+    enough: Callable[[], bool] | None = None
+
+
+class Wait(NamedTuple):
+    """How a process runner waits before a core's next poll, as the core asks (`wait(now)`).
+
+    The runner first hands over what `take` names, in order, then polls; with nothing to take,
+    it waits for the next frame on any bus of `on` until `until`, hands it over, asks again
+    (the frame may leave a backlog to take), and polls. `until` None: no deadline of the core's
+    (the runner still polls now and then, to see a stop); no buses and no `until`: poll now."""
+
+    on: tuple[str, ...] = ()
+    until: float | None = None
+    take: tuple[Take, ...] = ()
+
+
+def fresh(t_rx: float, now: float, period_s: float) -> bool:
+    """A periodic frame received at `t_rx` (on the clock of `now`) less than half a period ago:
+    nothing newer of it can be queued behind it, so there is no backlog to take."""
+    return now - t_rx < 0.5 * period_s
 
 
 @runtime_checkable
@@ -29,3 +56,15 @@ class Core(Protocol):
     def take(self) -> list[Outgoing]: ...  # the frames made since the last call, in order
 
     def status(self) -> dict: ...  # the status line's figures
+
+
+@runtime_checkable
+class Served(Core, Protocol):
+    """A core the generic process runner runs (`hil.runtime.lifecycle.Node.serve`) from its
+    first frame to its last cycle: it says how to wait, and how a stop signal ends it."""
+
+    done: bool
+
+    def wait(self, now: float) -> Wait: ...  # how the runner waits before the next poll
+
+    def begin_stop(self, now: float) -> None: ...  # a stop signal: a controlled stop, done in time

@@ -136,9 +136,9 @@ class BusGroup:
         self._fd_list = list(self.fds or ())
         self._one = next(iter(self.buses.items())) if len(self.buses) == 1 else None
 
-    def recv(self, timeout: float) -> tuple[str, Frame] | None:
-        """The next frame of any bus (name, frame), waiting up to `timeout`: one bus in its own
-        recv, several in one select() on their sockets, or where an interface has none, in
+    def recv_frame(self, timeout: float) -> tuple[str, Frame] | None:
+        """The next frame of any bus (name, frame), waiting up to `timeout`: one bus in
+        `recv_frame`, several in one select() on their sockets, or where an interface has none, in
         turns of 1 ms."""
         if self._one is not None:
             name, bus = self._one
@@ -174,10 +174,8 @@ class BusGroup:
         return sum(drain(bus, lambda m, name=name: handle(name, m)) for name, bus in self.buses.items())
 
 
-def is_fresh(msg: Frame, period_s: float) -> bool:
-    """Received (kernel timestamp) less than half a period ago: nothing newer of a periodic
-    frame can be queued behind it, so there is no backlog to skip."""
-    return msg.timestamp > 0 and time.time() - msg.timestamp < 0.5 * period_s
+STOP_POLL_S = 0.01  # a runner waiting on the buses sees a stop signal within this
+STAMP_WINDOW_S = 60.0  # a receive time further back than this is on another clock: taken as now
 
 
 SUPERVISOR_ENV = "HIL_SUPERVISOR_PID"  # set by the supervisor for the nodes it starts
@@ -257,6 +255,56 @@ class Node:
             self.status.event(ev.name, **ev.fields())
         core.events.clear()
         self.cycle = max(core.k, 0)
+
+    def arrival(self, msg: Frame) -> Frame:
+        """`msg` with its receive time on this node's clock, the clock of `poll(now)`, as the
+        cores judge time by when frames arrived, not when they were read. The kernel stamps
+        a frame on the wall clock as it arrives (python-can's `timestamp`); a frame the
+        transport left unstamped, or stamped on another clock, counts as arriving now."""
+        now = self.clock.now()
+        t = msg.timestamp - time.time() + now
+        msg.timestamp = min(t, now) if t > now - STAMP_WINDOW_S else now
+        return msg
+
+    def serve(self, core, buses: dict[str, can.BusABC]) -> None:
+        """The generic runner: run `core` (a `hil.runtime.contract.Served`) until it is done,
+        waiting as it asks (`core.wait(now)`, a `Wait`), every frame handed over with its
+        arrival on this clock, and polled after every frame and at its deadlines. A stop
+        signal begins the core's controlled stop; a second one ends the loop at once."""
+        groups: dict[tuple[str, ...], BusGroup] = {}
+        clock, on_frame = self.clock, core.on_frame
+
+        def feed(bus: str, msg: Frame) -> None:
+            on_frame(bus, self.arrival(msg))
+
+        while not core.done:
+            if self.stop:
+                if self.stop.count > 1:
+                    break
+                core.begin_stop(clock.now())
+                if core.done:
+                    break
+            now = clock.now()
+            w = core.wait(now)
+            if not w.take and (w.on or w.until is not None):
+                left = STOP_POLL_S if w.until is None else min(STOP_POLL_S, max(0.0, w.until - now))
+                if w.on:
+                    group = groups.get(w.on)
+                    if group is None:
+                        group = groups[w.on] = BusGroup({name: buses[name] for name in w.on})
+                    got = group.recv_frame(left)
+                    if got is not None:
+                        feed(*got)
+                        w = core.wait(clock.now())  # what the frame leaves to take first
+                else:
+                    clock.sleep_until(now + left)
+            for bus, enough in w.take:
+                drain(buses[bus], lambda m, bus=bus: feed(bus, m), until=enough)
+            core.poll(clock.now())
+            self.flush(core, buses)
+            if self.status.due():
+                self.status.beat(**core.status())
+        self.status.beat(force=True, **core.status())
 
     def shutdown(self) -> None:
         if self._shut:

@@ -37,6 +37,7 @@ from hil.protocol.cansimple import command_frame
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState, servo_node
 from hil.protocol.counters import behind, counter, status_due
 from hil.protocol.frame import Frame
+from hil.runtime.contract import Take, Wait, fresh
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
 
@@ -81,6 +82,9 @@ class ServoCore(Outbox):
         self.id_ctl = cc.message(f"NodeStatus_{NODE_CONTROLLER}").frame_id
         # what the kernel (or the in-process engine) delivers to this node
         self.drive_bus, self.control_bus = spec.drive_bus(joint), spec.control_bus(joint)  # its buses
+        self._on_drive, self._on_control = (self.drive_bus,), (self.control_bus,)
+        self._take_refs = Wait(take=(Take(self.control_bus, self.ref_in),))
+        self._take_late = Wait(take=(Take(self.drive_bus), *self._take_refs.take))
         self.subscriptions = {self.drive_bus: [self.id_hb, self.id_enc], self.control_bus: [self.id_ref, self.id_ctl]}
         self.lockstep = spec.lockstep
         self.n = spec.cfg.cycles
@@ -164,14 +168,25 @@ class ServoCore(Outbox):
         k = self.k + (len(self.enc) - 1 if self.enc and not self.lockstep else 0)
         return self.ref is not None and self.ref.counter == counter(k - 1)
 
-    def awaiting(self) -> str | None:
-        """The bus whose next frame the core needs before it can step: its drive bus (the next
-        encoder sample), its control bus (lockstep: the reference of k-1, until it is lost), or None."""
-        if not self.enc:
-            return self.drive_bus
-        if self.lockstep and self.k > 0 and not self.ref_in() and self.stop_at is None:
-            return self.control_bus
-        return None
+    def _awaiting_ref(self) -> bool:
+        """Lockstep, a sample in: the reference of k-1 is still to come (none before cycle 1,
+        and none awaited once a stop has begun)."""
+        return self.k > 0 and not self.ref_in() and self.stop_at is None
+
+    def wait(self, now: float) -> Wait:
+        """How the runner waits before the next poll: for the controller's heartbeat, then on
+        the drive bus (bring-up; the next encoder sample). With a sample in: lockstep, for the
+        reference of k-1 on the control bus, until it is lost; realtime, no wait at all, but
+        first every reference already queued (until that of k-1 is in: AccRef(k) cannot precede
+        our JointState(k)), and before it, when the sample came late (a stall held us up), the
+        drive's whole backlog, so the poll acts on the freshest."""
+        if self.stage is Stage.WAIT_CONTROLLER:
+            return Wait(self._on_control, self.next_wakeup())
+        if self.stage is not Stage.RUN or not self.enc:
+            return Wait(self._on_drive, self.next_wakeup())
+        if self.lockstep:
+            return Wait(self._on_control, self.next_wakeup()) if self._awaiting_ref() else Wait()
+        return self._take_late if not fresh(self.enc[-1].timestamp, now, self.p.T) else self._take_refs
 
     # ------------------------------------------------------------------ decisions
     def begin_stop(self, now: float) -> None:
@@ -241,7 +256,7 @@ class ServoCore(Outbox):
                     raise self._fault(f"encoder estimate of drive node {self.node} missing")
                 return
             if self.lockstep:
-                if self.awaiting() == self.control_bus and not self._lost(now):
+                if self._awaiting_ref() and not self._lost(now):
                     return  # the reference of k-1 awaited, until it is lost
                 enc = self.enc.pop(0)
             else:
