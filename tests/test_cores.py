@@ -146,7 +146,7 @@ def test_servo_says_how_to_wait_for_each_input_it_needs():
     s.poll(t + 2 * T)
     assert s.wait(t + 2 * T).until == pytest.approx(t + 2 * T + sp.cfg.runtime.loss_timeout_s)  # until lost
     s.on_frame("control", sp.control.acc_ref(0, 5.0, counter=0))
-    assert s.wait(t + 2 * T) == ((), None, ())  # all in: poll now
+    assert s.wait(t + 2 * T) == Wait()  # all in: poll now
 
 
 def test_servo_realtime_takes_the_queued_references_and_after_a_stall_the_drive_backlog():
@@ -294,12 +294,36 @@ def test_emulator_lockstep_says_how_to_wait_at_each_step_of_a_cycle_and_of_the_f
     assert emu.wait(late).take == (Take("drive"),)  # the timeout due: what is queued first
     emu.recorder_cycle, emu.k, emu.sampled = 0, 500, False  # 500 cycles ahead of the recorder
     emu.poll(0.1)
-    assert emu.wait(0.1) == Wait((), None, (Take("control"),))  # a checkpoint
+    assert emu.wait(0.1) == Wait(take=(Take("control"),))  # a checkpoint
     emu.poll(0.1)
     assert emu.waiting_recorder and emu.wait(0.1).on == ("control",)
     emu.on_frame("control", sp.control.node_status(NODE_RECORDER, NodeRole.RECORDER, NodeState.RUN, 450, 0, 0, 1))
     emu.poll(0.1)
     assert not emu.waiting_recorder and emu.sampled
+
+
+def test_emulator_realtime_says_how_to_wait_through_a_cycle_and_after_a_stall():
+    """Sample k on the timer to its deadline, urgent, spinning the busy tail; mid-period on the
+    timer, not on the torques; then the torques already queued, then the rest until the
+    cutoff; periods a stall took are caught up at once, not urgently."""
+    sp = spec(lockstep=False)
+    emu = EmulatorCore(sp)
+    arm(sp, emu, 0.0)
+    emu.start(0.0)
+    t0, busy = emu.t0, sp.cfg.runtime.busy_wait_s
+    assert emu.wait(0.0) == Wait(until=t0, busy=busy, urgent=True)
+    emu.poll(t0)
+    assert emu.sampled and emu.wait(t0) == Wait(until=t0 + 0.5 * T)
+    emu.poll(t0 + 0.5 * T)
+    assert emu.wait(t0 + 0.5 * T) == Wait(take=(Take("drive"),))  # what came before mid-period
+    emu.poll(t0 + 0.5 * T)
+    assert emu.wait(t0 + 0.5 * T) == Wait(("drive",), emu.cutoff())
+    assert emu.wait(emu.cutoff()).take == (Take("drive"),)  # the cutoff due: what is queued first
+    emu.poll(emu.cutoff())  # no torques came: the plant steps with the held setpoints
+    assert not emu.sampled and emu.wait(t0 + T).urgent
+    assert emu.wait(t0 + 3.2 * T) == Wait()  # a stall took two periods: caught up now, calmly
+    emu.poll(t0 + 3.2 * T)
+    assert emu.k == 3 and emu.skipped == 2 and emu.sampled
 
 
 def test_emulator_latches_a_command_that_follows_the_periods_torque():

@@ -115,15 +115,17 @@ def test_every_core_keeps_the_core_contract():
     from hil import config
     from hil.controller.core import ControllerCore
     from hil.emulator.core import EmulatorCore
-    from hil.runtime.contract import Core
+    from hil.runtime.contract import Core, Served
     from hil.runtime.spec import BenchSpec
     from hil.servo.core import ServoCore
 
     cfg, _ = config.load("paper-fig15")
     sp = BenchSpec.build(cfg, {"*": "udp"}, lockstep=True)
     for core in (ServoCore(sp, 0), ControllerCore(sp), EmulatorCore(sp)):
-        assert isinstance(core, Core), type(core).__name__
+        assert isinstance(core, Core) and isinstance(core, Served), type(core).__name__  # the generic runner's too
         assert set(core.subscriptions) <= set(sp.buses) and all(core.subscriptions.values())
+        w = core.wait(0.0)  # it waits only on buses it hears
+        assert set(w.on) | {t.bus for t in w.take} <= set(core.subscriptions)
 
 
 def test_each_kind_of_event_has_its_own_name_and_its_record_is_its_fields():

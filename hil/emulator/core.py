@@ -87,6 +87,7 @@ class EmulatorCore(Outbox):
         self.running = False  # bring-up over: cycles run
         self.sampled = False  # sample k is out, its torques are being collected
         self.collecting = False  # realtime: past mid-period (truth sent), collecting until the cutoff
+        self.taking = False  # realtime: collecting began, what came before is still queued
         self.t0: float | None = None  # realtime: sample k is due at t0 + k T (`start`)
         self.finished = False  # every cycle run and its truth sent
         self.stopped = False  # a stop signal: the cycles end (the runner answers what is queued)
@@ -341,7 +342,7 @@ class EmulatorCore(Outbox):
             return True
         return any(e is not None and now >= e for e in (a.watchdog_expiry() for a in self.axes))
 
-    # ------------------------------------------------------------- lockstep
+    # ------------------------------------------------------------- the runner's
     @property
     def done(self) -> bool:
         return self.finished or self.stopped
@@ -350,13 +351,30 @@ class EmulatorCore(Outbox):
         self.stopped = True
 
     def wait(self, now: float) -> Wait:
-        """Lockstep, the cycles running: how the runner waits before the next poll. For the
-        torques on the drive buses; at a checkpoint, and while the recorder trails, for its
-        NodeStatus on the control bus (flow control, `_flow_blocked`); none before a sample
-        that is due. Whenever a timeout is due (`behind`), first every frame already queued
-        on the bus awaited."""
+        """How the runner waits before the next poll, once the cycles run. Whenever a timeout,
+        a cycle's torques or a watchdog is due (`behind`), first every frame already queued
+        on the bus awaited.
+
+        Lockstep: for the torques on the drive buses; at a checkpoint, and while the recorder
+        trails, for its NodeStatus on the control bus (flow control, `_flow_blocked`); none
+        before a sample that is due.
+        Realtime: on the timer to sample k's deadline, urgent, spinning the last
+        `runtime.busy_wait_s`, or at once where a stall took periods (`catch_up`, not urgent);
+        then on the timer to mid-period (the truth of k-1), and not on the torques: a frame
+        that wakes a sleeping reader costs its sender (the servo) 20-50 us on a VM, a timer
+        wake-up costs nobody else anything; then every torque already queued, and the rest on
+        the drive buses until the cutoff."""
         if self.behind(now):
             return self._take_control if self.waiting_recorder else self._take_drives
+        if not self.lockstep:
+            T = self.cfg.period_s
+            if not self.sampled:
+                if self.k >= self.n or now >= self.t0 + (self.k + 1) * T:
+                    return Wait()  # the last cycle run, or periods to catch up on
+                return Wait(until=self.t0 + self.k * T, busy=self.cfg.runtime.busy_wait_s, urgent=True)
+            if not self.collecting:
+                return Wait(until=self.t0 + (self.k + 0.5) * T)
+            return self._take_drives if self.taking else Wait(self._on_drives, self.cutoff())
         if self.at_checkpoint:
             return self._take_control
         if self.waiting_recorder:
@@ -430,8 +448,9 @@ class EmulatorCore(Outbox):
         if not self.collecting:
             if now >= self.t0 + (self.k + 0.5) * T:
                 self.send_truth()  # off the critical path: once the servos are done with sample k
-                self.collecting = True
+                self.collecting = self.taking = True
             return
+        self.taking = False
         if self.torques_in() or now >= self.cutoff():
             if not self.torques_in():
                 self.late += 1  # an axis still late keeps its previous setpoint, as an ODrive does

@@ -7,9 +7,10 @@ recorder (whose NodeStatus.Cycle is the last SimTick it wrote).
 Realtime: samples go out on absolute deadlines t0 + k T; the plant integrates from
 mid-period on, once the torques of the cycle are in (or at the latest T/4 before the next
 deadline, holding the previous setpoint of an axis that is late, as an ODrive does), so each
-sample is ready and sent on time. The core decides all of it (`poll` at `next_wakeup()`);
-this loop sleeps, waits on the bus, and hands over frames with their arrival times on its
-clock, all that is queued first whenever the core is `behind` (it may have stalled).
+sample is ready and sent on time. The core decides all of it, how to wait included
+(`EmulatorCore.wait`); the generic runner (`Node.serve`) sleeps, waits on the bus, switches
+the `--rt` priority, and hands over frames with their arrival times on its clock. This
+runner adds the bring-up, the cycles' start, and the serving after the last one.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import time
 
 from hil.emulator.core import EmulatorCore
 from hil.runtime.lifecycle import BusGroup, Node
-from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
+from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES
 from hil.runtime.spec import SIM_BUS, BenchSpec
 from hil.transport.bus import open_for, open_send_only
 
@@ -100,47 +101,14 @@ class EmulatorNode(Node):
             self.status.beat(**core.status())
 
     def _run_realtime(self) -> None:
-        core, cfg = self.core, self.cfg
-        busy = cfg.runtime.busy_wait_s
+        core = self.core
         now = self.clock.now()
         core.start(now)
-        # --rt: urgent (SCHED_FIFO 80) only from the sleep before a sample until it is sent
-        urgent = fifo_priority()
-        calm = min(EMULATOR_BETWEEN_SAMPLES, urgent) if urgent else None
         self.status.event("schedule", t0_wall_ns=time.time_ns() + round((core.t0 - now) * 1e9),
-                          period_s=cfg.period_s)
-        while core.k < core.n and not core.finished and not self.stop:
-            core.catch_up(self.clock.now())  # a stall: the periods it took, before the urgent part
-            if core.k >= core.n:
-                break
-            self._flush()
-            if urgent:
-                set_fifo_priority(urgent)
-            self.clock.sleep_until(core.next_wakeup(), busy)
-            core.poll(self.clock.now())  # sample k
-            self._flush()
-            if calm:
-                set_fifo_priority(calm)
-            if not core.sampled:
-                continue  # finished: the sleep took the last periods
-            # torque(k) acts over the whole period whenever it arrives, so sleep on the timer
-            # to mid-period and take what came, instead of being woken by each torque frame:
-            # a frame that wakes a sleeping reader costs its sender (the servo) 20-50 us on a
-            # VM, a timer wake-up costs nobody else anything
-            self.clock.sleep_until(core.next_wakeup())
-            core.poll(self.clock.now())  # the truth of k-1
-            self._flush()  # at mid-period, once the servos are done: not near the next deadline
-            self._drain_drives()
-            while core.sampled:  # the missing torques, until the core steps the plant
-                now = self.clock.now()
-                if core.behind(now):  # late: first every frame that came by now, stall or not
-                    self._drain_drives()
-                core.poll(now)
-                if core.sampled:
-                    self._recv_drive(core.next_wakeup() - now)
-            self._flush()
-            self.status.beat(**core.status())
-        if not core.finished:
+                          period_s=self.cfg.period_s)
+        self.calm_priority = EMULATOR_BETWEEN_SAMPLES  # --rt: SCHED_FIFO 80 only for the sample
+        self.serve(core, self.bus)
+        if not core.finished:  # stopped: the last truth, and the Done event
             core.finish()
-        self._flush()
-        self.status.beat(force=True, **core.status())
+            self._flush()
+            self.status.beat(force=True, **core.status())

@@ -27,11 +27,16 @@ class Wait(NamedTuple):
     The runner first hands over what `take` names, in order, then polls; with nothing to take,
     it waits for the next frame on any bus of `on` until `until`, hands it over, asks again
     (the frame may leave a backlog to take), and polls. `until` None: no deadline of the core's
-    (the runner still polls now and then, to see a stop); no buses and no `until`: poll now."""
+    (the runner still polls now and then, to see a stop); no buses and no `until`: poll now.
+    A wait on no bus sleeps on the timer to `until`, spinning its last `busy` seconds (wake-up
+    precision for a deadline). `urgent`: under `--rt`, this wait and the poll after it run at
+    the node's own priority, the others at its lower one between them (the emulator's)."""
 
     on: tuple[str, ...] = ()
     until: float | None = None
     take: tuple[Take, ...] = ()
+    busy: float = 0.0
+    urgent: bool = False
 
 
 def fresh(t_rx: float, now: float, period_s: float) -> bool:

@@ -23,6 +23,7 @@ import can
 
 from hil.errors import NodeFault
 from hil.protocol.frame import Frame
+from hil.runtime.realtime import fifo_priority, set_fifo_priority
 from hil.transport.bus import recv_frame, send_frame
 
 PR_SET_TIMERSLACK = 29
@@ -212,6 +213,7 @@ class Node:
         self.cycle = 0
         self.crash_at: int | None = None  # an injected kill's cycle (`with_faults`)
         self.rt = False  # --rt: SCHED_FIFO, affinity and locked memory where permitted
+        self.calm_priority: int | None = None  # --rt: its SCHED_FIFO priority outside urgent waits (`serve`)
         # start-up phases (monotonic): the interpreter up (`hil.cli.STARTED`), the node built
         # (imports, config, DBCs), then ready (buses open)
         self.t_started: float | None = None
@@ -270,9 +272,13 @@ class Node:
         """The generic runner: run `core` (a `hil.runtime.contract.Served`) until it is done,
         waiting as it asks (`core.wait(now)`, a `Wait`), every frame handed over with its
         arrival on this clock, and polled after every frame and at its deadlines. A stop
-        signal begins the core's controlled stop; a second one ends the loop at once."""
+        signal begins the core's controlled stop; a second one ends the loop at once. Under
+        `--rt` with a `calm_priority`, a wait that is not `urgent` lowers the node to it."""
         groups: dict[tuple[str, ...], BusGroup] = {}
         clock, on_frame = self.clock, core.on_frame
+        urgent = fifo_priority() if self.calm_priority is not None else None
+        calm = min(self.calm_priority, urgent) if urgent else None
+        at_urgent = True
 
         def feed(bus: str, msg: Frame) -> None:
             on_frame(bus, self.arrival(msg))
@@ -286,18 +292,20 @@ class Node:
                     break
             now = clock.now()
             w = core.wait(now)
-            if not w.take and (w.on or w.until is not None):
+            if calm is not None and w.urgent is not at_urgent:
+                set_fifo_priority(urgent if w.urgent else calm)
+                at_urgent = w.urgent
+            if w.on and not w.take:
+                group = groups.get(w.on)
+                if group is None:
+                    group = groups[w.on] = BusGroup({name: buses[name] for name in w.on})
                 left = STOP_POLL_S if w.until is None else min(STOP_POLL_S, max(0.0, w.until - now))
-                if w.on:
-                    group = groups.get(w.on)
-                    if group is None:
-                        group = groups[w.on] = BusGroup({name: buses[name] for name in w.on})
-                    got = group.recv_frame(left)
-                    if got is not None:
-                        feed(*got)
-                        w = core.wait(clock.now())  # what the frame leaves to take first
-                else:
-                    clock.sleep_until(now + left)
+                got = group.recv_frame(left)
+                if got is not None:
+                    feed(*got)
+                    w = core.wait(clock.now())  # what the frame leaves to take first
+            elif w.until is not None and not w.take:  # on the timer
+                clock.sleep_until(min(w.until, now + STOP_POLL_S), w.busy)
             for bus, enough in w.take:
                 drain(buses[bus], lambda m, bus=bus: feed(bus, m), until=enough)
             core.poll(clock.now())
