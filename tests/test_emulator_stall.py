@@ -161,8 +161,10 @@ def test_a_torque_read_late_counts_for_its_period_by_when_it_came():
     hand_over(emu, frames, now)
     emu.poll(now)
     assert emu.k == 1 and emu.late == 0 and emu.axes[0].torque_target == pytest.approx(0.02)
-    emu.poll(now)  # the periods it was late are skipped, the one due is sampled
-    assert emu.k == 5 and emu.skipped == 4 and emu.sampled
+    emu.poll(now)  # the periods it was late are skipped
+    assert emu.k == 5 and emu.skipped == 4 and not emu.sampled and emu.next_wakeup() <= now
+    emu.poll(now)  # the one due is sampled, at the next poll (the runner's urgent part)
+    assert emu.sampled
     emu.poll(now)  # past its mid-period too
     assert emu.collecting
     cutoff = emu.cutoff()

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import io
+import json
+import os
 import time
 
 import can
+import pytest
 
 from hil.protocol.frame import Frame
 from hil.runtime.contract import Take, Wait, fresh
@@ -109,6 +112,38 @@ def test_the_generic_runner_begins_a_controlled_stop_and_a_second_signal_ends_it
     core = Scripted([Wait(until=node.clock.now() + 60.0)])
     node.serve(core, {})
     assert core.log == []
+
+
+def test_the_generic_runner_polls_urgent_waits_at_the_nodes_priority_and_the_rest_at_its_calm_one():
+    """--rt: a node with a `calm_priority` (the emulator's between samples) runs each `urgent`
+    wait and the poll after it at its own SCHED_FIFO priority, and the others at the calm one.
+    In a child process of its own, at SCHED_FIFO 80 where the kernel grants it."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
+            node = _node()
+            node.calm_priority = 55
+            core = Scripted([Wait(urgent=True), Wait(), Wait(urgent=True), Wait(until=node.clock.now()), Wait()])
+            core.poll = lambda now: (core.log.append(os.sched_getparam(0).sched_priority),
+                                     setattr(core, "done", not core.waits))
+            node.serve(core, {})
+            os.write(w, json.dumps(core.log).encode())
+        except PermissionError:
+            os.write(w, b"refused")
+        except BaseException:
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w)
+    got = os.read(r, 4096)
+    os.close(r)
+    assert os.waitpid(pid, 0)[1] == 0
+    if got == b"refused":
+        pytest.skip("SCHED_FIFO refused here")
+    assert json.loads(got) == [80, 55, 80, 55, 55]
 
 
 def test_a_frame_arrives_on_the_nodes_clock():

@@ -401,23 +401,24 @@ class EmulatorCore(Outbox):
             return self.t0 + (self.k + 0.5) * T  # mid-period: the truth of k-1
         return self.cutoff()
 
-    def catch_up(self, now: float) -> None:
+    def catch_up(self, now: float) -> bool:
         """Realtime, between cycles: more than a period late (a stall), `skip` the periods due.
         Integrating them takes time too, so a runner that is slower than real time (a slow or
         loaded machine) finds more due at each catch-up and would never catch up: when a
         backlog of SLIP_MIN or more has not shrunk since the last catch-up, the schedule moves
-        instead (`slip`)."""
+        instead (`slip`). True when it did either."""
         if self.t0 is None or self.sampled:
-            return
+            return False
         due = min(int((now - self.t0) / self.cfg.period_s), self.n) - self.k
         if due <= 0:
             self._backlog = 0
-            return
+            return False
         if self._backlog >= SLIP_MIN and due >= self._backlog:
             self.slip(due)
         else:
             self.skip(self.k + due)
         self._backlog = due
+        return True
 
     def slip(self, count: int) -> None:
         """Realtime, the runner unable to keep up: the schedule moves `count` periods later
@@ -438,8 +439,8 @@ class EmulatorCore(Outbox):
             return
         T = self.cfg.period_s
         if not self.sampled:
-            if self.k < self.n:
-                self.catch_up(now)
+            if self.k < self.n and self.catch_up(now):
+                return  # the sample at the next poll: the runner's urgent part, not this one's
             if self.k >= self.n:
                 self.finish()
             elif now >= self.t0 + self.k * T:
