@@ -1,6 +1,7 @@
-"""Random frames on the control bus during a lockstep run (a bad cable, a misconfigured node):
-the run completes, the log reads, every odd frame is counted, and nothing of it is applied (the
-drive bus carries exactly what a clean run with the same data ID carries)."""
+"""Random frames on the control bus during a lockstep run (a bad cable, a misconfigured node), and
+error frames on a drive bus (a CAN controller's reports of bus errors): the run completes, the
+log reads, every odd frame is counted, and nothing of it is applied (the drive bus carries
+exactly what a clean run with the same data ID carries)."""
 
 from __future__ import annotations
 
@@ -24,6 +25,8 @@ UP = [sys.executable, "-m", "hil.cli", "up", "paper-fig15", "--lockstep", "--bus
 # own IDs (the resolved control DBC's), the rest on random 11- and 29-bit IDs, at random FD
 # lengths with random payloads. It tallies, as the bench's E2E rule sees them, what it sent:
 # malformed (a known ID at another length), corrupt (its length, a CRC that fails) and unknown.
+# Every 40th frame it also sends an error frame on the drive bus, its class bits those of
+# CAN_ERR_TX_TIMEOUT | CAN_ERR_ACK (0x021: where an ID would be, drive node 1's Heartbeat).
 FUZZER = """
     import json, random, subprocess, sys, threading, time
     import can
@@ -42,11 +45,12 @@ FUZZER = """
                 up.set()
         up.set()
     threading.Thread(target=read_err, daemon=True).start()
-    sent = {{"malformed": 0, "corrupt": 0, "unknown": 0, "applied": 0}}
+    sent = {{"malformed": 0, "corrupt": 0, "unknown": 0, "applied": 0, "error_frames": 0}}
     fuzzing_ended_first = False
     if {fuzz!r} and up.wait(180) and p.poll() is None:
         rng = random.Random(19)
         bus = can.Bus(interface="hil_udp", channel="239.74.163.10", port=43120, fd=True)
+        drive = can.Bus(interface="hil_udp", channel="239.74.163.11", port=43121)
         for i in range({frames}):
             if rng.random() < 1 / 3:
                 fid = rng.choice(known)
@@ -66,9 +70,14 @@ FUZZER = """
                     kind = "corrupt"
             if kind != "message":
                 sent[kind] += 1
+            if i % 40 == 0:
+                drive.send(can.Message(arbitration_id=0x021, is_error_frame=True, is_extended_id=False,
+                                       data=bytes(8)))
+                sent["error_frames"] += 1
             if i % 2:
                 time.sleep(0.001)
         bus.shutdown()
+        drive.shutdown()
         fuzzing_ended_first = p.poll() is None
     out, _ = p.communicate(timeout=300)
     print(json.dumps({{"rc": p.returncode, "out": out, "err": "".join(err), "sent": sent,
@@ -100,6 +109,9 @@ def test_random_frames_on_the_control_bus_are_counted_and_never_applied(tmp_path
         (sent["malformed"], sent["corrupt"], sent["unknown"])
     assert sum(rep["buses"]["control"]["malformed"].values()) == sent["malformed"]
     assert f["lost"] == 0 and ref["frames"]["malformed"] == ref["frames"]["corrupt"] == 0
+    # the error frames are counted as such, on their bus, and never logged as a frame (a Heartbeat)
+    assert f["error_frames"] == rep["buses"]["drive"]["error_frames"] == sent["error_frames"] == 30
+    assert ref["frames"]["error_frames"] == 0
     # the figures are those of the clean run: nothing malformed was decoded
     assert rep["deviation"] == ref["deviation"]
     assert rep["dob"] == ref["dob"]

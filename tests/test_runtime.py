@@ -175,6 +175,7 @@ def test_a_runner_hands_on_frames_and_never_an_error_frame():
         assert name == "drive" and type(f) is Frame and bytes(f.data) == b"\x03"
         tx.send(can.Message(arbitration_id=0x020, is_error_frame=True, data=bytes(8), is_extended_id=False))
         assert BusGroup({"drive": rx}).recv_frame(0.05) is None
+        assert rx.error_frames == 4  # each counted on its bus
     finally:
         tx.shutdown()
         rx.shutdown()

@@ -304,12 +304,14 @@ print(" ".join(got))
 
 def test_an_error_frame_on_the_group_is_not_a_frame_for_the_bench():
     """python-can's udp_multicast carries error frames too (`is_error_frame`); `recv_frame`
-    skips them, with exact-ID filters or none, and a poll still gets the frame behind one."""
+    skips them, with exact-ID filters or none, and a poll still gets the frame behind one; the
+    recorder's bulk read skips them too; each receiver counts what it skipped."""
     out = _run_in_netns("""
 import can
 from hil.transport.bus import exact_filters, recv_frame
 kw = dict(interface="hil_udp", channel="239.74.163.59", port=45010)
 tx, plain, exact = can.Bus(**kw), can.Bus(**kw), can.Bus(**kw, can_filters=exact_filters([0x021]))
+bulk = can.Bus(**kw)
 tx.send(can.Message(arbitration_id=0x021, is_error_frame=True, data=bytes(8), is_extended_id=False))
 tx.send(can.Message(arbitration_id=0x021, data=b"ok", is_extended_id=False))
 out = []
@@ -321,6 +323,8 @@ tx.send(can.Message(arbitration_id=0x021, is_error_frame=True, data=bytes(8), is
 tx.send(can.Message(arbitration_id=0x021, data=b"ok", is_extended_id=False))
 recv_frame(plain, 30.0)  # in order to every socket of the group: once plain has both, so has exact
 out.append(bytes(recv_frame(exact, 0.0).data).decode())  # a poll, past the error frame
+out += [bytes(f[5]).decode() for f in bulk.recv_frames(10)]
+out += [str(b.error_frames) for b in (plain, exact, bulk)]
 print(" ".join(out))
 """)
-    assert out.split() == ["ok", "None", "ok", "None", "ok"]
+    assert out.split() == ["ok", "None", "ok", "None", "ok", "ok", "ok", "2", "2", "2"]

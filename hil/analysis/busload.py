@@ -355,10 +355,15 @@ def bus_load(view, warnings: list[str]) -> dict[str, dict]:
                       "unknown_ids": odd.get("unknown_ids", 0),
                       "kernel_dropped": int(log.stats.get(bus, {}).get("kernel_dropped", 0)),
                       "unrecorded_at_stop": int(log.stats.get(bus, {}).get("unrecorded_at_stop", 0)),
+                      "error_frames": int(log.stats.get(bus, {}).get("error_frames", 0)),
                       "over_capacity": peak > 100.0}
         if buses[bus]["unrecorded_at_stop"]:
             warnings.append(f"{bus} bus: {buses[bus]['unrecorded_at_stop']} frames were still queued when the "
                             "recorder stopped (it lagged behind the bus); they are not in the log")
+        if buses[bus]["error_frames"]:
+            warnings.append(f"{bus} bus: {buses[bus]['error_frames']} error frames (its CAN controllers' reports "
+                            "of bus errors: no ACK, bit or stuff errors, error passive, bus off); counted, not "
+                            "logged as frames")
         if peak > 100.0:
             warnings.append(f"{bus} bus would be over 100 % on real hardware (peak {peak:.0f} % in 10 ms "
                             "windows); vcan and udp hide this")

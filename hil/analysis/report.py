@@ -49,6 +49,7 @@ def report(log: Log) -> dict:
                    "unknown_id": sum(b["unknown_id_frames"] for b in channels.values()),
                    "kernel_dropped": sum(b["kernel_dropped"] for b in channels.values()),
                    "unrecorded_at_stop": sum(b["unrecorded_at_stop"] for b in channels.values()),
+                   "error_frames": sum(b["error_frames"] for b in channels.values()),
                    "per_message": per_msg},
         "deviation": deviation,
         "dob": dob,

@@ -63,7 +63,7 @@ def render_text(r: dict, width: int | None = None) -> str:
     f = r["frames"]
     con.print(f"frames: lost {f['lost']}  duplicated {f['duplicated']}  out of order {f['out_of_order']}  "
               f"corrupt {f['corrupt']}  malformed {f.get('malformed', 0)}  "
-              f"unknown id {f.get('unknown_id', 0)}")
+              f"unknown id {f.get('unknown_id', 0)}  error frames {f.get('error_frames', 0)}")
     if r["deviation"]["joint"]:  # a task-space run has no joint command to deviate from
         d = Table(title="joint deviation q_cmd - q (rad)")
         for c in ("joint", "rms", "max", "final"):

@@ -17,7 +17,7 @@ from hil.recorder.core import RecorderCore
 from hil.recorder.writer import MCAPRecorder, frame_of, open_log
 from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
-from hil.transport.bus import open_for, send_frame
+from hil.transport.bus import open_for, recv_frame, send_frame
 
 BATCH_S = 0.002
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
@@ -29,16 +29,18 @@ BACKLOG_MAX_S = 600.0  # the run's backlog, at most: for an interface whose rece
 
 def queued_frames(bus: can.BusABC, limit: int) -> list[RawFrame]:
     """Up to `limit` frames already queued, as `LoopbackUdpBus.recv_frames` gives them: in bulk
-    where the backend can (hil_udp), else one can.Message at a time."""
+    where the backend can (hil_udp), else one at a time through the transport's edge. Error
+    frames (a CAN controller's reports, not traffic) are skipped and counted on the bus
+    (`error_frames`), never logged as a frame of their class bits' ID."""
     bulk = getattr(bus, "recv_frames", None)
     if bulk is not None:
         return bulk(limit)
     out = []
     while len(out) < limit:
-        msg = bus.recv(timeout=0.0)
-        if msg is None:
+        frame = recv_frame(bus, 0.0)
+        if frame is None:
             break
-        out.append(frame_of(msg))
+        out.append(frame_of(frame))
     return out
 
 
@@ -152,6 +154,7 @@ class RecorderNode(Node):
         if self.rec is not None:
             for name, b in self.bus.items():
                 self.rec.stats[name].kernel_dropped = int(getattr(b, "rx_dropped", 0))
+                self.rec.stats[name].error_frames = int(getattr(b, "error_frames", 0))
             self.status.beat(force=True, **self.core.status())  # finalizing
             self.core.finalize()
             self.status.event("finalized", path=str(self.path),

@@ -50,6 +50,7 @@ from hil.logfile.names import (
 )
 from hil.logfile.packed import PACKED_BATCH, PACKED_ENCODING, PACKED_LAYOUT, PackedBatch
 from hil.protocol.codec import _Codec, crc_ok, dbc_text
+from hil.protocol.frame import Frame
 from hil.runtime.spec import BenchSpec
 
 
@@ -94,14 +95,15 @@ class BusStats:
     requests: int = 0  # RTR (or empty) requests for a drive's message: no payload to decode
     kernel_dropped: int = 0
     unrecorded_at_stop: int = 0  # still queued when the final drain ended (a lagging recorder)
+    error_frames: int = 0  # the CAN controllers' error reports (socketcan's error frames): counted, not logged
 
     def lost(self) -> int:
         """Frames on the bus that are not in the log."""
         return self.kernel_dropped + self.unrecorded_at_stop
 
 
-def frame_of(msg: can.Message) -> RawFrame:
-    """A can.Message as `record_frame` takes it; a message without a receive time is stamped now."""
+def frame_of(msg: Frame) -> RawFrame:
+    """A received Frame as `record_frame` takes it; one without a receive time is stamped now."""
     t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
     return t, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch, bytes(msg.data)
 
@@ -157,7 +159,7 @@ class MCAPRecorder:
         # the SDK's native channel: log(bytes, log_time=...) without the Python wrapper's checks
         return foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._ctx).base
 
-    def record(self, bus_name: str, msg: can.Message) -> None:
+    def record(self, bus_name: str, msg: Frame) -> None:
         ts = msg.timestamp
         self.record_frame(bus_name, int(ts * 1e9) if ts else time.time_ns(), msg.arbitration_id,
                           msg.is_extended_id, msg.is_fd, msg.bitrate_switch, msg.data)

@@ -416,7 +416,7 @@ BUS_LABELS = {"frames": "frames", "load_pct": "load (%)", "peak_load_pct": "peak
               "load_exact_pct": "exact load (%)", "peak_load_exact_pct": "exact peak 10 ms (%)",
               "bitrate": "bitrate (bit/s)", "data_bitrate": "data bitrate (bit/s)",
               "kernel_dropped": "kernel drops", "unknown_id_frames": "unknown-ID frames",
-              "unknown_ids": "unknown IDs", "unrecorded_at_stop": "unrecorded at stop",
+              "unknown_ids": "unknown IDs", "unrecorded_at_stop": "unrecorded at stop", "error_frames": "error frames",
               "over_capacity": "over capacity", "stuffing_sample_frames": "stuffing sample (frames)"}
 
 

@@ -62,9 +62,16 @@ def recv_frame(bus: can.BusABC, timeout: float | None) -> Frame | None:
     other interface's message is converted (`from_message`). Error frames are skipped: they
     are a CAN controller's reports, not traffic, and their class bits sit where an ID would
     (python-can's socketcan receives them whatever the ID filters: CAN_ERR_TX_TIMEOUT | ACK is
-    0x021, drive node 1's Heartbeat), so a core never reads one as data."""
+    0x021, drive node 1's Heartbeat), so a core never reads one as data; they are counted,
+    per bus (`error_frames`)."""
     own = getattr(bus, "recv_frame", None)
     return own(timeout) if own is not None else recv_converted(bus, timeout)
+
+
+def skipped_error(bus: can.BusABC) -> None:
+    """Count an error frame a receive path skipped, on the bus object (`error_frames`: the udp
+    backend has it; any other python-can bus gets it at its first)."""
+    bus.error_frames = getattr(bus, "error_frames", 0) + 1
 
 
 def recv_converted(bus: can.BusABC, timeout: float | None) -> Frame | None:
@@ -76,6 +83,7 @@ def recv_converted(bus: can.BusABC, timeout: float | None) -> Frame | None:
             return None
         if not msg.is_error_frame:
             return from_message(msg)
+        skipped_error(bus)
         if deadline is not None:
             timeout = max(0.0, deadline - time.monotonic())
 

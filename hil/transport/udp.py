@@ -105,6 +105,7 @@ class LoopbackUdpBus(BusABC):
         self._own = receive_own_messages
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self.rx_dropped = 0  # kernel drop count (SO_RXQ_OVFL), cumulative
+        self.error_frames = 0  # error frames skipped by recv_frame and recv_frames: counted, never delivered
         try:
             rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
             rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -235,6 +236,7 @@ class LoopbackUdpBus(BusABC):
             if exact is not None and (d[b"arbitration_id"], d[b"is_extended_id"]) not in exact:
                 continue
             if skip_errors and d[b"is_error_frame"]:  # see `hil.transport.bus.recv_frame`
+                self.error_frames += 1
                 continue
             t_ns = d[b"t_ns"]
             if t_ns is not None:
@@ -268,14 +270,17 @@ class LoopbackUdpBus(BusABC):
         """Up to `limit` queued frames, without blocking, as (receive time ns, arbitration_id,
         is_extended_id, is_fd, bitrate_switch, data), with no can.Message built per frame: the
         recorder's bulk path (measured 4.1 against 6.6 us a frame through `recv`). Only the
-        kernel's id filter applies here, not python-can's user-space one."""
+        kernel's id filter applies here, not python-can's user-space one. Error frames are
+        skipped and counted (`error_frames`), as by `recv_frame`."""
         out = []
         while len(out) < limit:
             try:
                 d = self._read(block=False)
             except BlockingIOError:
                 break
-            if d is not None:
+            if d is not None and d[b"is_error_frame"]:
+                self.error_frames += 1
+            elif d is not None:
                 t_ns = d[b"t_ns"] if d[b"t_ns"] is not None else int(d[b"timestamp"] * 1e9)
                 out.append((t_ns, d[b"arbitration_id"], d[b"is_extended_id"], d[b"is_fd"], d[b"bitrate_switch"],
                             d[b"data"]))
