@@ -133,7 +133,7 @@ def test_the_generic_runner_polls_urgent_waits_at_the_nodes_priority_and_the_res
             os.write(w, json.dumps(core.log).encode())
         except PermissionError:
             os.write(w, b"refused")
-        except BaseException:
+        except BaseException:  # noqa: BLE001 - whatever it was, the child must end here
             code = 1
         finally:
             os._exit(code)
