@@ -324,9 +324,9 @@ def test_emulator_realtime_says_how_to_wait_through_a_cycle_and_after_a_stall():
     assert emu.wait(t0 + 3.2 * T) == Wait()  # a stall took two periods: caught up now, calmly
     emu.poll(t0 + 3.2 * T)
     assert emu.k == 3 and emu.skipped == 2 and not emu.sampled
-    assert emu.wait(t0 + 3.2 * T) == Wait(until=t0 + 3 * T, busy=busy, urgent=True)  # then the sample, urgent
-    emu.poll(t0 + 3.2 * T)
-    assert emu.sampled
+    assert emu.wait(t0 + 4.5 * T) == Wait(until=t0 + 3 * T, busy=busy, urgent=True)  # then the sample, urgent
+    emu.poll(t0 + 4.5 * T)  # though catching up took another period: caught up again, and sampled
+    assert emu.k == 4 and emu.skipped == 3 and emu.sampled and not emu.caught_up
 
 
 def test_emulator_latches_a_command_that_follows_the_periods_torque():

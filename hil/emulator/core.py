@@ -88,6 +88,7 @@ class EmulatorCore(Outbox):
         self.sampled = False  # sample k is out, its torques are being collected
         self.collecting = False  # realtime: past mid-period (truth sent), collecting until the cutoff
         self.taking = False  # realtime: collecting began, what came before is still queued
+        self.caught_up = False  # realtime: a poll caught up on a stall, the sample is next
         self.t0: float | None = None  # realtime: sample k is due at t0 + k T (`start`)
         self.finished = False  # every cycle run and its truth sent
         self.stopped = False  # a stop signal: the cycles end (the runner answers what is queued)
@@ -199,7 +200,7 @@ class EmulatorCore(Outbox):
         if k % self.hb_cycles == 0:
             for a in self.axes:
                 self._heartbeat(a)
-        self.sampled = True
+        self.sampled, self.caught_up = True, False
         self._sample = s
         return s
 
@@ -369,7 +370,7 @@ class EmulatorCore(Outbox):
         if not self.lockstep:
             T = self.cfg.period_s
             if not self.sampled:
-                if self.k >= self.n or now >= self.t0 + (self.k + 1) * T:
+                if self.k >= self.n or (now >= self.t0 + (self.k + 1) * T and not self.caught_up):
                     return Wait()  # the last cycle run, or periods to catch up on
                 return Wait(until=self.t0 + self.k * T, busy=self.cfg.runtime.busy_wait_s, urgent=True)
             if not self.collecting:
@@ -439,8 +440,11 @@ class EmulatorCore(Outbox):
             return
         T = self.cfg.period_s
         if not self.sampled:
-            if self.k < self.n and self.catch_up(now):
-                return  # the sample at the next poll: the runner's urgent part, not this one's
+            # a stall: the first catch-up in this poll, the sample in the next (the runner's
+            # urgent part), which may catch up again (the first took time too) but samples
+            if self.k < self.n and self.catch_up(now) and not self.caught_up:
+                self.caught_up = True
+                return
             if self.k >= self.n:
                 self.finish()
             elif now >= self.t0 + self.k * T:
