@@ -302,14 +302,38 @@ def test_emulator_lockstep_says_how_to_wait_at_each_step_of_a_cycle_and_of_the_f
     assert not emu.waiting_recorder and emu.sampled
 
 
+def test_emulator_says_how_to_wait_from_its_bring_up_to_the_serving_after_its_last_cycle():
+    """Outside the cycles, on the drive buses until the next heartbeat; in realtime the bring-up's
+    end starts the schedule and says so, its t0 on the wall clock in the log; under `hil up`
+    (`serve_after`) the last cycle does not end the core, a stop does."""
+    sp = spec(lockstep=False)
+    hb = sp.cfg.emulator.heartbeat_period_s
+    emu = EmulatorCore(sp, serve_after=True)
+    emu.poll(0.0)
+    assert not emu.running and not emu.done and emu.wait(0.0) == Wait(("drive",), hb)
+    assert emu.wait(emu._bringup_deadline()).take == (Take("drive"),)  # the timeout due: what is queued first
+    arm(sp, emu, 0.01)
+    [schedule] = [e for e in emu.events if isinstance(e, ev.Schedule)]
+    assert schedule == ev.Schedule(t0=emu.t0, period_s=T) and emu.t0 > 0.01
+    assert schedule.fields(lambda t: round(t * 1e9) + 7) == {"t0_wall_ns": round(emu.t0 * 1e9) + 7, "period_s": T}
+    emu.k = emu.n
+    emu.poll(1.0)  # the last cycle run: its truth and counts
+    assert emu.finished and not emu.done and emu.wait(1.0) == Wait(("drive",), emu.next_wakeup())
+    assert emu.next_wakeup() <= 1.0 + hb  # still heartbeating to the drives' clients
+    emu.begin_stop(1.1)
+    assert emu.done
+    plain = EmulatorCore(sp)
+    plain.finished = True
+    assert plain.done  # alone, the last cycle ends it
+
+
 def test_emulator_realtime_says_how_to_wait_through_a_cycle_and_after_a_stall():
     """Sample k on the timer to its deadline, urgent, spinning the busy tail; mid-period on the
     timer, not on the torques; then the torques already queued, then the rest until the
     cutoff; periods a stall took are caught up at once, not urgently."""
     sp = spec(lockstep=False)
     emu = EmulatorCore(sp)
-    arm(sp, emu, 0.0)
-    emu.start(0.0)
+    arm(sp, emu, 0.0)  # the bring-up's end starts the cycles
     t0, busy = emu.t0, sp.cfg.runtime.busy_wait_s
     assert emu.wait(0.0) == Wait(until=t0, busy=busy, urgent=True)
     emu.poll(t0)

@@ -343,9 +343,10 @@ def test_realtime_emulator_skips_the_cycles_a_stall_took_and_logs_them():
     cfg.duration_s = 12 * cfg.period_s
     spec = BenchSpec.build(cfg, {"*": "udp"})
     status = io.StringIO()
-    # two sleeps a cycle (to the deadline, to mid-period): sleep 12 is cycle 5's second
-    node = EmulatorNode(spec, status=Status("emulator", stream=status), clock=SteppedClock(12, 3.2 * cfg.period_s),
-                        stop=StopAfterRun(lambda: node.cycle >= cfg.cycles))
+    # streaming from power-on (`free_run`: no bring-up to wait for), two sleeps a cycle (to the
+    # deadline, to mid-period): sleep 12 is cycle 5's second
+    node = EmulatorNode(spec, free_run=True, status=Status("emulator", stream=status),
+                        clock=SteppedClock(12, 3.2 * cfg.period_s), stop=StopAfterRun(lambda: node.cycle >= cfg.cycles))
     sim, drive = open_for(spec.buses["sim"]), open_for(spec.buses["drive"])
     try:
         node.configure()

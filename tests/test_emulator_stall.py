@@ -64,8 +64,7 @@ def realtime_core() -> tuple:
     for m in (sp.drive.set_controller_mode(node, ControlMode.TORQUE_CONTROL, 1),
               sp.drive.set_axis_state(node, AxisState.CLOSED_LOOP_CONTROL)):
         feed(emu, "drive", m, 0.0)
-    assert emu.running and emu.axes[0].torque_enabled
-    emu.start(0.0)
+    assert emu.running and emu.axes[0].torque_enabled and emu.t0 is not None  # the cycles started
     return sp, emu
 
 

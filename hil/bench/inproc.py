@@ -89,7 +89,7 @@ class InprocEngine:
         ev = {"node": node, "event": name, **fields}
         self.events.append(ev)
         fields = {k: v for k, v in ev.items() if k != "event"}
-        self.recorder.on_event(name, fields, int((self.wall0 + self.now) * 1e9))  # virtual time, as the frames
+        self.recorder.on_event(name, fields, self._wall_ns(self.now))  # virtual time, as the frames
 
     def _collect(self, core) -> None:
         out = core.take()
@@ -103,8 +103,12 @@ class InprocEngine:
             self.queue.extend(out)
         if core.events:
             for ev in core.events:
-                self._event(core.name, ev.name, ev.fields())
+                self._event(core.name, ev.name, ev.fields(self._wall_ns))
             core.events.clear()
+
+    def _wall_ns(self, t: float) -> int:
+        """A time on the virtual clock, on the wall clock as the log has it."""
+        return int((self.wall0 + t) * 1e9)
 
     def _poll(self, core) -> None:
         core.poll(self.now)
@@ -138,8 +142,6 @@ class InprocEngine:
                 collect(core)
             if self.t_run is None and emu.running:
                 self.t_run, self.t_loop = now, time.perf_counter()
-                if not lockstep:
-                    emu.start(now)  # the cycles' schedule, as the realtime emulator node starts it
 
     def _wire_step(self, poll: bool = True) -> bool:
         """The wires' next end of frame: virtual time goes to it, and the frames ending then go
@@ -206,7 +208,7 @@ class InprocEngine:
             cat = StopCategory.CONTROLLED
             self._event("supervisor", "stop", {"category": int(cat), "category_name": cat.describe(),
                                                "reason": reason, "fault_node": fault_node,
-                                               "t_detect_ns": int((self.wall0 + self.now) * 1e9)})
+                                               "t_detect_ns": self._wall_ns(self.now)})
             self._stop()
         if ok:  # the cycles until their log is complete, without set-up
             self.loop_s = time.perf_counter() - self.t_loop

@@ -14,11 +14,12 @@ ground truth on the sim channel (dbc/sim.dbc). It owns the bench's cycle.
   torque. A drive latches its setpoint for the period: a command to an axis that already
   answered is applied after the plant step, so the period's torque and the axes it applied
   to never depend on arrival order.
-- Realtime (`start`, then `poll` at `next_wakeup()`): sample k at t0 + k T; at mid-period the
-  truth of k-1; then the torques of cycle k until T/4 before the next deadline (`cutoff`; an
-  axis still late keeps its previous setpoint for the period, counted `late`), and the plant
-  steps. `skip` integrates the periods a stall made it miss, with the held setpoints; a
-  runner slower than real time moves the schedule instead (`slip`, logged).
+- Realtime (`start`, as the bring-up ends; then `poll` at `next_wakeup()`): sample k at
+  t0 + k T; at mid-period the truth of k-1; then the torques of cycle k until T/4 before the
+  next deadline (`cutoff`; an axis still late keeps its previous setpoint for the period,
+  counted `late`), and the plant steps. `skip` integrates the periods a stall made it miss,
+  with the held setpoints; a runner slower than real time moves the schedule instead
+  (`slip`, logged).
 - Time is judged by when frames arrived, not when they were read: in realtime `msg.timestamp`
   is the frame's arrival on the clock of `poll(now)` (the runner's), each axis's watchdog is
   fed then, and a torque counts for its period if it arrived by the cutoff (one after it is
@@ -35,7 +36,8 @@ import numpy as np
 from hil.emulator.axis import Axis, AxisConfig
 from hil.emulator.plant import Plant, Sample
 from hil.errors import DecodeError, NodeFault
-from hil.logfile.events import AxisStateChanged, Done, Event, FaultInjected, Skipped, Slipped, StreamingUnarmed
+from hil.logfile.events import (AxisStateChanged, Done, Event, FaultInjected, Schedule, Skipped, Slipped,
+                                StreamingUnarmed)
 from hil.protocol.cansimple import command_of
 from hil.protocol.codec import CAN_CLASSIC_MAX, NODE_RECORDER
 from hil.protocol.counters import counter
@@ -53,11 +55,13 @@ SLIP_MIN = 3  # realtime: a backlog of this many periods that does not shrink mo
 class EmulatorCore(Outbox):
     name = "emulator"
 
-    def __init__(self, spec: BenchSpec, free_run: bool = False, forever: bool = False):
+    def __init__(self, spec: BenchSpec, free_run: bool = False, forever: bool = False,
+                 serve_after: bool = False):
         self.spec, self.cfg = spec, spec.cfg
         cfg, dc = self.cfg, spec.drive
         self.dc, self.cc = dc, spec.control
         self.free_run = free_run
+        self.serve_after = serve_after  # after the last cycle, the drives served until stopped (`hil up`)
         tr = cfg.trajectory
         q0 = np.asarray(tr.points[0] if tr.kind == "joint_ptp" else tr.start_q, dtype=float)
         self.plant = Plant(cfg, spec.robot, q0)
@@ -246,7 +250,10 @@ class EmulatorCore(Outbox):
 
     def stop(self) -> None:
         """The bench stops: commands latched for the next period act now, as a drive acts on
-        a command when it comes (latching keeps a period's setpoint)."""
+        a command when it comes (latching keeps a period's setpoint). A realtime run stopped
+        before its last cycle ends with it (`finish`): the last truth and its counts."""
+        if not self.lockstep and not self.finished:
+            self.finish()
         self.sampled = self.collecting = False
         self._apply_latched()
 
@@ -294,10 +301,13 @@ class EmulatorCore(Outbox):
                 self._heartbeat(a)
 
     def bring_up(self, now: float) -> bool:
-        """Heartbeats on the clock until the axes are armed; True once the cycles may run."""
+        """Heartbeats on the clock until the axes are armed; True once the cycles may run
+        (in realtime, on their schedule from now: `start`)."""
         self.serve(now)
         if self.armed(now):
             self.running, self.t_wait = True, now
+            if not self.lockstep:
+                self.start(now)
         return self.running
 
     def armed(self, now: float) -> bool:
@@ -319,8 +329,7 @@ class EmulatorCore(Outbox):
         return self.t_start + self.cfg.runtime.lockstep_timeout_s * 10
 
     def next_wakeup(self) -> float | None:
-        cycles = self.running if self.lockstep else self.t0 is not None
-        if not cycles or self.finished:
+        if not self.running or self.finished:
             return self.t_hb + self.cfg.emulator.heartbeat_period_s
         if self.lockstep:
             return self.t_wait + self.cfg.runtime.lockstep_timeout_s
@@ -333,7 +342,7 @@ class EmulatorCore(Outbox):
         time; a real drive's CAN controller takes each frame as it comes."""
         if self.finished:
             return False
-        if not self.running and self.t0 is None:  # bring-up
+        if not self.running:  # bring-up
             return self.t_start is not None and now >= self._bringup_deadline()
         if self.lockstep:
             return now >= self.t_wait + self.cfg.runtime.lockstep_timeout_s
@@ -346,15 +355,17 @@ class EmulatorCore(Outbox):
     # ------------------------------------------------------------- the runner's
     @property
     def done(self) -> bool:
-        return self.finished or self.stopped
+        return self.stopped or (self.finished and not self.serve_after)
 
     def begin_stop(self, now: float) -> None:
         self.stopped = True
 
     def wait(self, now: float) -> Wait:
-        """How the runner waits before the next poll, once the cycles run. Whenever a timeout,
-        a cycle's torques or a watchdog is due (`behind`), first every frame already queued
-        on the bus awaited.
+        """How the runner waits before the next poll. Whenever a timeout, a cycle's torques or
+        a watchdog is due (`behind`), first every frame already queued on the bus awaited.
+
+        Outside the cycles (bring-up, and serving after the last one): on the drive buses
+        until the next heartbeat.
 
         Lockstep: for the torques on the drive buses; at a checkpoint, and while the recorder
         trails, for its NodeStatus on the control bus (flow control, `_flow_blocked`); none
@@ -367,6 +378,8 @@ class EmulatorCore(Outbox):
         the drive buses until the cutoff."""
         if self.behind(now):
             return self._take_control if self.waiting_recorder else self._take_drives
+        if not self.running or self.finished:
+            return Wait(self._on_drives, self.next_wakeup())
         if not self.lockstep:
             T = self.cfg.period_s
             if not self.sampled:
@@ -388,6 +401,7 @@ class EmulatorCore(Outbox):
     def start(self, now: float) -> None:
         """Realtime: the cycles start, sample k due at t0 + k T, t0 = `now` + START_S."""
         self.t0 = now + START_S
+        self.events.append(Schedule(self.t0, self.cfg.period_s))
 
     def cutoff(self) -> float:
         """Realtime: the torques of cycle k count if they arrived by this time."""
@@ -431,9 +445,8 @@ class EmulatorCore(Outbox):
         self.slipped += count
 
     def _poll_realtime(self, now: float) -> None:
-        if self.t0 is None:  # bring-up: the runner has not started the cycles
-            if not self.running:
-                self.bring_up(now)
+        if not self.running:
+            self.bring_up(now)
             return
         if self.finished:
             self.serve(now)

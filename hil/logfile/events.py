@@ -11,19 +11,25 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Callable, ClassVar
 
 
 @dataclass(frozen=True, slots=True)
 class Event:
     name: ClassVar[str]
+    on_clock: ClassVar[tuple[str, ...]] = ()  # fields that are times on the core's clock
 
-    def fields(self) -> dict:
-        """The record's fields, in declaration order; an optional field left None is left out."""
+    def fields(self, wall_ns: Callable[[float], int] | None = None) -> dict:
+        """The record's fields, in declaration order; an optional field left None is left out.
+        With `wall_ns` (its runner's clock to the wall clock, in ns), a time on the core's clock
+        (`on_clock`) is given as `<field>_wall_ns`, the time a log holds: the core's clock is
+        its process's own."""
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if v is not None or f.default is not None:
+            if wall_ns is not None and f.name in self.on_clock:
+                out[f"{f.name}_wall_ns"] = wall_ns(v)
+            elif v is not None or f.default is not None:
                 out[f.name] = v
         return out
 
@@ -93,6 +99,15 @@ class StreamingUnarmed(Event):
     """Free-running emulator: samples go out although these axes are not armed."""
     name: ClassVar[str] = "streaming_unarmed"
     axes: list
+
+
+@dataclass(frozen=True, slots=True)
+class Schedule(Event):
+    """Realtime: the cycles start, sample k due at t0 + k period_s."""
+    name: ClassVar[str] = "schedule"
+    on_clock: ClassVar[tuple[str, ...]] = ("t0",)
+    t0: float
+    period_s: float
 
 
 @dataclass(frozen=True, slots=True)

@@ -254,9 +254,13 @@ class Node:
         for bus, msg in core.take():
             send_frame(buses[bus], msg)
         for ev in core.events:
-            self.status.event(ev.name, **ev.fields())
+            self.status.event(ev.name, **ev.fields(self.wall_ns))
         core.events.clear()
         self.cycle = max(core.k, 0)
+
+    def wall_ns(self, t: float) -> int:
+        """A time on this node's clock, on the wall clock (ns), as the log holds times."""
+        return time.time_ns() + round((t - self.clock.now()) * 1e9)
 
     def arrival(self, msg: Frame) -> Frame:
         """`msg` with its receive time on this node's clock, the clock of `poll(now)`, as the
