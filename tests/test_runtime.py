@@ -10,6 +10,7 @@ import time
 import can
 import pytest
 
+from hil.logfile.events import Schedule
 from hil.protocol.frame import Frame
 from hil.runtime.contract import Take, Wait, fresh
 from hil.runtime.lifecycle import STOP_POLL_S, BusGroup, Node, Status, StopFlag, drain
@@ -112,6 +113,20 @@ def test_the_generic_runner_begins_a_controlled_stop_and_a_second_signal_ends_it
     core = Scripted([Wait(until=node.clock.now() + 60.0)])
     node.serve(core, {})
     assert core.log == []
+
+
+def test_a_time_on_the_cores_clock_in_an_event_is_logged_on_the_wall_clock():
+    """`Event.on_clock`: the runner reports such a field as `<field>_wall_ns`, the same instant
+    on the wall clock, as a log holds times (the realtime `schedule`'s t0)."""
+    node = _node()
+    core = Scripted([Wait()])
+    core.events.append(Schedule(t0=node.clock.now() + 2.0, period_s=0.001))
+    wall = time.time_ns()
+    node.flush(core, {})
+    [line] = [json.loads(x) for x in node.status.stream.getvalue().splitlines()]
+    assert line["event"] == "schedule" and line["period_s"] == 0.001 and "t0" not in line
+    assert abs(line["t0_wall_ns"] - (wall + 2_000_000_000)) < 50_000_000  # 2 s ahead, within the test's own time
+    assert not core.events  # reported once
 
 
 def test_the_generic_runner_polls_urgent_waits_at_the_nodes_priority_and_the_rest_at_its_calm_one():
