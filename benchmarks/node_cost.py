@@ -244,10 +244,10 @@ LEGEND = ("per cycle run (the cycles the log has in the steady part): CPU us = u
           "(clock_nanosleep); migr = moves to the other CPU (perf)")
 
 
-def table(title: str, rows: dict[str, dict], nodes: list[str], extra: list[str]) -> str:
+def table(title: str, rows: dict[str, dict], nodes: list[str], extra: list[str], period_s: float = 0.001) -> str:
     """Per cycle run: one line per node, their sum, then the `extra` processes (not in the sum),
-    and the sum's CPU against the 1 ms period. "core %": CPU over the window's wall time, which
-    differs from CPU per cycle / 1 ms where cycles were skipped."""
+    and the sum's CPU against the period. "core %": CPU over the window's wall time, which
+    differs from CPU per cycle / period where cycles were skipped."""
     head = f"{'':16}" + "".join(f"{h:>{len(fmt.format(0))+1}}" for _, h, fmt in COLUMNS)
     lines = [title, head]
 
@@ -271,7 +271,8 @@ def table(title: str, rows: dict[str, dict], nodes: list[str], extra: list[str])
         if n in rows:
             lines.append(line(n, rows[n]))
     if total.get("cpu_us") is not None:
-        lines.append(f"sum of the nodes' CPU per cycle run / 1 ms period: {total['cpu_us'] / 1000:.2f} "
+        lines.append(f"sum of the nodes' CPU per cycle run / {period_s * 1e3:g} ms period: "
+                     f"{total['cpu_us'] / (period_s * 1e6):.2f} "
                      f"(sched run time {total.get('run_us', 0) / 1000:.2f}); per wall-clock ms: "
                      f"{total.get('core_pct', 0) / 100:.2f}; the machine has {os.cpu_count()} cores")
     return "\n".join(lines)

@@ -4,8 +4,8 @@
     python benchmarks/realtime.py [--duration 10] [--repeat 3] [--rt | --both] [--scenario paper-fig15]
                                   [--designs servos-in-one,recorder-in-emulator,three]
 
-Three things at 1 kHz, judged by one rule: cycle k is missed when its work is not done by
-deadline k+1.
+Three things at 1 kHz (at the scenario's period: `--scenario realtime-250hz` runs all three
+at 4 ms), judged by one rule: cycle k is missed when its work is not done by deadline k+1.
 
 - The bench: `hil up SCENARIO --bus udp --duration S` (realtime, 3 joints, recorder on). Its
   work is done when every joint's AccRef(k) is on the bus (the servos need it for cycle k+1).
@@ -65,13 +65,13 @@ from hil.transport.bus import recv_frame, send_frame
 from lockstep import (ACC, ENC, JS, MON, N_JOINTS, RECORDER_STATUS, SEND_ONLY, SIM, TICK, TORQUE, TRUTH,
                       _bus, _controls_of_controller, _drives_of_emulator, _proc, _rt, layout)
 
-T = 0.001
+T = 0.001  # the period: the scenario's, set by main (1 ms for paper-fig15)
 START_S = 0.002  # from "go" to the bare emulator's first deadline, as the bench's (`EmulatorCore.start`)
 LATE_MARGIN = 0.25  # the bare emulator collects the torques until this many periods before the next deadline
 WINDOW_MARGIN_S = 1.0  # the steady part: this long after the cycles start to this long before they end
 
 
-def empty_loop(duration: float, busy: float, out: str, start_evt, rt: bool) -> None:
+def empty_loop(duration: float, busy: float, out: str, start_evt, rt: bool, period: float) -> None:
     """No work, the emulator's schedule: sleep to deadline - busy, spin, record the wake time.
     With `rt`, it gets what `--rt` gives the emulator (SCHED_FIFO at the emulator's priority)."""
     from hil.runtime.realtime import apply_rt
@@ -80,13 +80,13 @@ def empty_loop(duration: float, busy: float, out: str, start_evt, rt: bool) -> N
     if rt:
         apply_rt("emulator")
     clock = Clock()
-    n = int(duration / T)
+    n = int(duration / period)
     wake = np.zeros(n, dtype=np.int64)
     start_evt.wait()
     t0 = clock.now() + 0.002
     wall0 = time.time_ns() + 2_000_000
     for k in range(n):
-        clock.sleep_until(t0 + k * T, busy)
+        clock.sleep_until(t0 + k * period, busy)
         wake[k] = int((clock.now() - t0) * 1e9)  # lateness is wake - k T
     np.savez(out, wake_ns=wake, wall0_ns=wall0)
 
@@ -141,9 +141,10 @@ def bench_cycles(path: Path) -> dict:
             "dropped": dropped}
 
 
-def judge(b: dict, e, period_ns: float = T * 1e9) -> dict:
+def judge(b: dict, e, period_ns: float | None = None) -> dict:
     """The misses of a run (the bench's, from `bench_cycles`, or the bare chain's in the same
     form) against the empty loop `e` that ran beside it, by the one rule."""
+    period_ns = T * 1e9 if period_ns is None else period_ns
     # the empty loop, on its own schedule: wake k later than deadline k+1 is a miss
     wake = e["wake_ns"]
     k = np.arange(len(wake))
@@ -440,7 +441,7 @@ def _rt_servos(ready, stop, rt):
 # ------------------------------------------------------------------ runs
 def _empty(ctx, seconds: float, busy: float, path: str, rt: bool):
     evt = ctx.Event()
-    p = ctx.Process(target=empty_loop, args=(seconds, busy, path, evt, rt))
+    p = ctx.Process(target=empty_loop, args=(seconds, busy, path, evt, rt, T))
     p.start()
     return p, evt
 
@@ -632,6 +633,8 @@ def main() -> None:
     netns.enter()
     from hil import config
 
+    global T
+    T = config.load(a.scenario)[0].period_s  # the scenario's period, for every loop beside it
     if a.scenario != "paper-fig15" and not a.no_bare:
         print(f"note: the bare chain has {N_JOINTS} joints, as paper-fig15", file=sys.stderr)
     busy = config.RuntimeConfig().busy_wait_s
@@ -678,7 +681,7 @@ def main() -> None:
             nodes = [n for n in rows if n not in ("supervisor", "empty loop")]
             what = "hil up" if kind == "bench" else "bare chain" if kind == "bare" else f"bare chain, {kind[5:]}"
             print(node_cost.table(f"{what}, {tag}: per cycle, median of {len(sel)} runs (steady part of each)",
-                                  rows, nodes, ["supervisor", "empty loop"]))
+                                  rows, nodes, ["supervisor", "empty loop"], T))
             print("CPU us per cycle, each run: " + "; ".join(
                 f"{n} " + " / ".join(f"{x['cost']['per_cycle'][n]['cpu_us']:.0f}" for x in sel
                                      if x.get("cost") and x["cost"]["per_cycle"].get(n))

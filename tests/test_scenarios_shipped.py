@@ -68,3 +68,16 @@ def test_dual_arm12_moves_twelve_joints_on_node_ids_0_to_11():
     # the servo's torque limit covers gravity at the start, with the unknown payload left aside
     g = pin.computeGeneralizedGravity(model, model.createData(), a)
     assert np.all(np.abs(g) < 0.5 * np.array([j.tau_max for j in cfg.joints]))
+
+
+def test_realtime_250hz_is_fig15_at_4_ms_and_meets_its_limits(tmp_path):
+    """The slower realtime scenario is Fig. 15 at T = 4 ms, and its physics hold at that period
+    (the encoder PLL stable at its substeps, the DOB loops settled): its own `--check` passes,
+    here on the in-process engine, which does not depend on the machine's speed."""
+    from tests.conftest import run_hil
+
+    fig15, _ = config.load("paper-fig15")
+    cfg, _ = config.load("realtime-250hz")
+    assert cfg.period_s == 0.004 and cfg.trajectory == fig15.trajectory and cfg.limits == fig15.limits
+    r = run_hil("up", "realtime-250hz", "--engine", "inproc", "--check", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
