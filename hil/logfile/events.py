@@ -2,16 +2,18 @@
 frozen class with its fields, and its `name` is the `event` of its `/hil/events` record.
 
 A core appends instances to its `events` list; its runner reports each one as
-`(ev.name, ev.fields())` (the processes engine on the node's status stream, the in-process
-engine to its recorder), so the log's records are these fields and nothing else. The log
-reader gives events back as dicts (`Log.events`): a log is read without this module.
+`(ev.name, ev.fields(wall_ns))` (the processes engine on the node's status stream, the
+in-process engine to its recorder), so the log's records are these fields and nothing else,
+a time on the core's clock given on the wall clock (`on_clock`). The log reader gives events
+back as dicts (`Log.events`): a log is read without this module.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 
 @dataclass(frozen=True, slots=True)
