@@ -31,6 +31,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import inspect_json
 from tests.vm.vmrun import run_in_vm, vm_available
 
 pytestmark = pytest.mark.vm
@@ -173,6 +174,28 @@ UP = [sys.executable, "-c", "import sys, hil.bench.supervisor as s\n"
       "from hil.cli import main\nmain()", "up"]
 
 
+ERROR_FRAMES = 20  # sent on vcan1 (the drive bus) while the bench records
+CAN_ERR_FLAG, CAN_ERR_ACK = 0x20000000, 0x00000020  # linux/can.h, linux/can/error.h
+
+
+def send_error_frames(res):
+    """Once the recorder has its sockets open (its MCAP exists), ERROR_FRAMES error frames on
+    vcan1, as a controller reports a missing ACK: the kernel delivers them to every socket
+    with an error mask (python-can sets one), and the bench must count and skip them."""
+    t_end = time.monotonic() + 1200
+    while not list((out / "run").glob("*.mcap")) and time.monotonic() < t_end:
+        time.sleep(0.2)
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.bind(("vcan1",))
+        for _ in range(ERROR_FRAMES):
+            s.send(struct.pack("=IB3x8s", CAN_ERR_FLAG | CAN_ERR_ACK, 8, bytes(8)))
+        s.close()
+        res["sent"] = ERROR_FRAMES
+    except OSError as e:
+        res["error"] = str(e)
+
+
 @step("up")
 def _():
     import threading
@@ -183,9 +206,11 @@ def _():
                           stderr=subprocess.PIPE, text=True)
     time.sleep(1.0)
     started = cd.poll() is None
-    side = {}
+    side, err = {}, {}
     t = threading.Thread(target=side_jobs, args=(side,))
     t.start()
+    te = threading.Thread(target=send_error_frames, args=(err,), daemon=True)
+    te.start()
     # paper-fig15 with the liveness timeouts relaxed: under TCG emulation the nice-19 recorder
     # can starve past the default 2 s heartbeat timeout (see SLOW_VM_OVERRIDES).
     r = run(UP + [str(cfg), "--lockstep", "--bus", "socketcan", "--duration", "0.3",
@@ -201,8 +226,10 @@ def _():
     links = {n: {k: (Path("/sys/class/net") / n / k).read_text().strip()
                  for k in ("mtu", "tx_queue_len", "operstate", "flags")} for n in ifaces()}
     t.join()
+    te.join(1.0)
     R["doctor"], R["nonroot"] = side["doctor"], side["nonroot"]
     return {"ifaces_before": before, "candump_started": started, "candump_rc": cd.returncode,
+            "error_frames": err,
             "candump_stderr": cd.stderr.read(), "run": r, "links": links,
             "ip_link": run(["ip", "-d", "link", "show", "vcan0"])["stdout"]}
 
@@ -520,6 +547,21 @@ def test_mcap_readable_on_host_with_frames_on_both_buses(vm):
     fd_drive = sum(n for (bus, _, fd, _), n in frames.items() if bus == "drive" and fd)
     assert fd_control > 0, "no CAN FD frames on the control bus"
     assert fd_drive == 0, "CAN FD frames on the classic drive bus"
+
+
+def test_error_frames_on_the_real_stack_are_counted_and_never_logged(vm):
+    """A CAN controller's error frames (CAN_ERR_FLAG, here a missing ACK sent on vcan1 while the
+    bench ran) reach the bench's sockets through the kernel; the run still completes, the
+    recorder counts them on the drive bus, and no frame of their ID is in the log."""
+    sent = _step(vm, "up")["error_frames"]
+    assert sent.get("sent"), sent
+    path = _mcap(vm)
+    rep = inspect_json(str(path))
+    counts = {bus: b.get("error_frames") for bus, b in rep["buses"].items()}
+    assert counts[BUS_OF["vcan1"]] == sent["sent"], counts
+    assert all(n == 0 for bus, n in counts.items() if bus != BUS_OF["vcan1"]), counts
+    assert rep["frames"]["error_frames"] == sent["sent"], rep["frames"]
+    assert not [k for k in _mcap_frames(path) if k[:2] == (BUS_OF["vcan1"], 0x20)], "logged as data"  # CAN_ERR_ACK
 
 
 def _candump_vs_mcap(vm) -> tuple[collections.Counter, collections.Counter]:
