@@ -105,7 +105,10 @@ def _load(path: Path) -> Database:
 
 
 def _clone(msg: Message, frame_id: int, name: str) -> Message:
-    new = copy.deepcopy(msg)
+    """A copy of a template message under another ID and name. Shallow: the copies share the
+    template's signals, which nothing changes once loaded (a deep copy was three quarters of
+    a node's DBC set-up); the database's refresh gives each its own codec."""
+    new = copy.copy(msg)
     new.frame_id = frame_id
     new.name = name
     return new
@@ -118,8 +121,7 @@ def _database(template: Database, messages: list[Message]) -> Database:
         buses=template.buses,
         version=template.version,
         dbc_specifics=template.dbc,
-    )
-    db.refresh()
+    )  # its constructor refreshes every message
     return db
 
 
@@ -140,13 +142,13 @@ def resolve_control_db(n_joints: int, template: Path = CONTROL_DBC) -> Database:
                      NODE_EMULATOR, NODE_RECORDER]
             msgs += [_clone(m, base_id + n, f"NodeStatus_{n}") for n in nodes]
         else:
-            msgs.append(copy.deepcopy(m))
+            msgs.append(copy.copy(m))
     return _database(tdb, msgs)
 
 
 def subset_db(db: Database, keep) -> Database:
     """The messages of a resolved database for which `keep(message)` holds (one bus's share)."""
-    return _database(db, [copy.deepcopy(m) for m in db.messages if keep(m)])
+    return _database(db, [copy.copy(m) for m in db.messages if keep(m)])
 
 
 def resolve_sim_db(n_joints: int) -> Database:
