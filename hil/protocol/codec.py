@@ -13,6 +13,7 @@ frame ID and the bytes before the CRC.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import secrets
 import struct
@@ -98,8 +99,19 @@ def parse_data_id(text: str) -> int:
 
 # ------------------------------------------------------------------ resolution
 def _load(path: Path) -> Database:
+    """The DBC at `path`, parsed once a process while the file is unchanged (a node resolves
+    each template for several buses). The result is a template: read, never changed."""
     try:
-        return cantools.database.load_file(str(path), strict=True)
+        st = Path(path).stat()
+    except OSError as exc:
+        raise ParseError(f"cannot load DBC {path}: {exc.strerror}") from exc
+    return _parse(str(path), st.st_mtime_ns, st.st_size)
+
+
+@functools.cache
+def _parse(path: str, mtime_ns: int, size: int) -> Database:
+    try:
+        return cantools.database.load_file(path, strict=True)
     except Exception as exc:  # cantools raises several types; one error for the user
         raise ParseError(f"cannot load DBC {path}: {exc}") from exc
 
