@@ -120,12 +120,16 @@ def test_a_time_on_the_cores_clock_in_an_event_is_logged_on_the_wall_clock():
     on the wall clock, as a log holds times (the realtime `schedule`'s t0)."""
     node = _node()
     core = Scripted([Wait()])
-    core.events.append(Schedule(t0=node.clock.now() + 2.0, period_s=0.001))
-    wall = time.time_ns()
+    wall_before = time.time_ns()
+    t = node.clock.now()
+    wall_after = time.time_ns()
+    core.events.append(Schedule(t0=t + 2.0, period_s=0.001))
+    time.sleep(0.01)  # converted later, at the flush: still the same instant
     node.flush(core, {})
     [line] = [json.loads(x) for x in node.status.stream.getvalue().splitlines()]
     assert line["event"] == "schedule" and line["period_s"] == 0.001 and "t0" not in line
-    assert abs(line["t0_wall_ns"] - (wall + 2_000_000_000)) < 50_000_000  # 2 s ahead, within the test's own time
+    slack = 100_000  # ns: the two clocks' readings and rounding
+    assert wall_before + 2_000_000_000 - slack <= line["t0_wall_ns"] <= wall_after + 2_000_000_000 + slack
     assert not core.events  # reported once
 
 

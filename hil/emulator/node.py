@@ -56,7 +56,7 @@ class EmulatorNode(Node):
         # stopped: what is already on the bus (the servos' IDLE at their stop, maybe unread while
         # lockstep waited for the recorder) and what was latched for the next period act now,
         # and are answered, as a drive acts on each command it received
-        self.drives.drain(lambda bus, msg: self.core.on_frame(bus, self.arrival(msg)))
+        self.drives.drain(self.feeder(self.core))
         self.core.stop()
         self.flush(self.core, self.bus)
         self.status.beat(force=True, **self.core.status())

@@ -272,6 +272,12 @@ class Node:
         msg.timestamp = min(t, now) if t > now - STAMP_WINDOW_S else now
         return msg
 
+    def feeder(self, core) -> Callable[[str, Frame], None]:
+        """`handle(bus, frame)` for frames read off the buses: to `core.on_frame`, with the
+        frame's arrival on this node's clock (`arrival`)."""
+        on_frame, arrival = core.on_frame, self.arrival
+        return lambda bus, msg: on_frame(bus, arrival(msg))
+
     def serve(self, core, buses: dict[str, can.BusABC]) -> None:
         """The generic runner: run `core` (a `hil.runtime.contract.Served`) until it is done,
         waiting as it asks (`core.wait(now)`, a `Wait`), every frame handed over with its
@@ -279,14 +285,11 @@ class Node:
         signal begins the core's controlled stop; a second one ends the loop at once. Under
         `--rt` with a `calm_priority`, a wait that is not `urgent` lowers the node to it."""
         groups: dict[tuple[str, ...], BusGroup] = {}
-        clock, on_frame = self.clock, core.on_frame
+        clock = self.clock
         urgent = fifo_priority() if self.calm_priority is not None else None
         calm = min(self.calm_priority, urgent) if urgent else None
         at_urgent = True
-
-        def feed(bus: str, msg: Frame) -> None:
-            on_frame(bus, self.arrival(msg))
-
+        feed = self.feeder(core)
         while not core.done:
             if self.stop:
                 if self.stop.count > 1:
