@@ -197,7 +197,8 @@ class DriveConfig(_Strict):
 
 
 class EmulatorConfig(_Strict):
-    substeps: int = Field(4, ge=1, le=100)  # integration and encoder-PLL substeps per period
+    substeps: int = Field(4, ge=1, le=100)  # integration substeps per period (and encoder-PLL steps, unless pll_substeps)
+    pll_substeps: int | None = Field(None, ge=1, le=400)  # encoder-PLL steps per period, a multiple of substeps (None: substeps)
     gravity: Vec3 = [0.0, 0.0, -9.81]  # m/s^2, world frame
     payload: Payload = Payload()  # a payload at the tool frame from the start
     contact: Contact | None = None  # a constant tool force over a window
@@ -207,6 +208,11 @@ class EmulatorConfig(_Strict):
     pll_bandwidth: Pos = 2000.0  # rad/s: drive-side encoder PLL (ODrive encoder.config.bandwidth)
     heartbeat_period_s: Pos = 0.01  # ODrive heartbeat_rate_ms; encoder estimates go every period_s
     drive: DriveConfig = DriveConfig()  # the emulated ODrive axes
+
+    @property
+    def pll_steps(self) -> int:
+        """The encoder PLL's steps per period: `pll_substeps`, else one a substep."""
+        return self.substeps if self.pll_substeps is None else self.pll_substeps
 
 
 class ServoConfig(_Strict):
@@ -369,11 +375,16 @@ class Config(_Strict):
         at = [c.at_s for c in self.emulator.payload_changes]
         if at != sorted(at):
             raise ValueError("emulator.payload_changes: expected in time order (at_s)")
-        kp_dt = 2.0 * self.emulator.pll_bandwidth * self.period_s / self.emulator.substeps
+        emu = self.emulator
+        if emu.pll_steps % emu.substeps:
+            raise ValueError(f"emulator.pll_substeps: a multiple of emulator.substeps ({emu.substeps}), "
+                             f"got {emu.pll_substeps}")
+        kp_dt = 2.0 * emu.pll_bandwidth * self.period_s / emu.pll_steps
         if kp_dt > 1.0:  # the discrete PLL (kp = 2 bw) is only stable for kp dt <= 1
-            need = int(-(-2.0 * self.emulator.pll_bandwidth * self.period_s // 1))
-            raise ValueError(f"emulator.substeps: >= {need} for pll_bandwidth "
-                             f"{self.emulator.pll_bandwidth:g} rad/s at period_s {self.period_s:g}")
+            need = int(-(-2.0 * emu.pll_bandwidth * self.period_s // 1))
+            key = "pll_substeps" if emu.pll_substeps is not None else "substeps"
+            raise ValueError(f"emulator.{key}: >= {need} for pll_bandwidth "
+                             f"{emu.pll_bandwidth:g} rad/s at period_s {self.period_s:g}")
         tr = self.trajectory
         if isinstance(tr, JointPTP):
             for i, p in enumerate(tr.points):

@@ -42,6 +42,18 @@ def test_errors_name_the_key_path(patch, path):
     assert "expected" in str(e.value)
 
 
+@pytest.mark.parametrize("emulator,key,says", [
+    ({"substeps": 4, "pll_substeps": 6}, "pll_substeps", "expected a multiple of emulator.substeps (4), got 6"),
+    ({"substeps": 2}, "substeps", "expected >= 4 for pll_bandwidth 2000"),  # kp dt = 2 bw T / steps <= 1
+    ({"substeps": 2, "pll_substeps": 2}, "pll_substeps", "expected >= 4 for pll_bandwidth 2000"),
+])
+def test_the_encoder_pll_steps_are_checked(emulator, key, says):
+    with pytest.raises(ConfigError) as e:
+        config.from_dict({**_base(), "emulator": emulator}, "x.yaml")
+    assert e.value.key_path == f"x.yaml:emulator.{key}" and says in str(e.value), str(e.value)
+    config.from_dict({**_base(), "emulator": {"substeps": 2, "pll_substeps": 4}}, "x.yaml")  # stable
+
+
 def test_unknown_scenario_lists_the_known_ones():
     with pytest.raises(ConfigError) as e:
         config.load("paper-fig99")

@@ -254,6 +254,28 @@ def test_plant_pll_converges_for_constant_velocity():
     assert np.mean(qds[50:]) == pytest.approx(0.5, rel=1e-3)  # back to the joint side, sign included
 
 
+def test_pll_steps_between_substeps_read_the_encoder_along_the_motion():
+    """`emulator.pll_substeps`: the drive's PLL runs several steps within one integration
+    substep, reading the encoder where the joint is along that substep's velocity. At a
+    constant velocity the motion is exact at any substep, so 2 substeps with 8 PLL steps give
+    the PLL estimates of 8 substeps, and not those of 2 PLL steps."""
+    def run(substeps: int, pll: int | None) -> np.ndarray:
+        cfg = ideal_cfg()
+        cfg.emulator.substeps, cfg.emulator.pll_substeps = substeps, pll
+        plant = make_plant(cfg)
+        plant.v[:] = [0.5, 0.0, 0.0]  # base yaw spins freely; shoulder and elbow braked
+        out = []
+        for _ in range(30):
+            plant.step(np.zeros(3), np.array([True, False, False]))
+            s = plant.sample()
+            out.append((s.pos_rev[0], s.vel_rev_s[0]))
+        return np.array(out)
+
+    fine, split, coarse = run(8, None), run(2, 8), run(2, None)
+    assert np.allclose(split, fine, rtol=1e-9, atol=1e-9)
+    assert not np.allclose(coarse, fine, rtol=1e-3, atol=1e-6)  # the test tells them apart
+
+
 def test_sample_tau_dis_is_eq3():
     """tau_dis = K_tn i - J_n q_ddot, with the plant's real acceleration, all disturbances on."""
     cfg = base_cfg()  # fig15: friction, ripple, kt error and a 1 kg payload

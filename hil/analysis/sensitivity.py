@@ -9,7 +9,7 @@ does not see it (`discrete_response`, derived from the loop as built, not from i
 
 - the drive holds K_tn i_q over each period (ZOH into J_n s^2), while tau_dis acts continuously;
 - the encoder is read every substep by the drive's PLL (ODrive's: kp = 2 bw, ki = bw^2, at
-  T / substeps), whose position and velocity at the sample are q and q_dot of JointState(k);
+  T / pll_steps), whose position and velocity at the sample are q and q_dot of JointState(k);
 - the DOB as discretized (ZOH on the current path, FOH on the velocity path, pole exp(-gT));
 - the servo applies AccRef(k-1) at sample k (the controller answers JointState(k) with
   AccRef(k), which the servo takes at k+1): one period of delay in the position loop.
@@ -37,7 +37,7 @@ def eq17_response(w: np.ndarray, J_n: float, g: float, K1: float, K2: float, dob
     return one_minus_g / (J_n * (s * s + K1 * s + K2))
 
 
-def discrete_response(w: float, J_n: float, g: float, K1: float, K2: float, T: float, substeps: int,
+def discrete_response(w: float, J_n: float, g: float, K1: float, K2: float, T: float, pll_steps: int,
                       pll_bw: float, dob: bool = True) -> complex:
     """(q_cmd - q) / tau_dis of the sampled loop at w, in steady state (see the module docstring).
 
@@ -53,7 +53,7 @@ def discrete_response(w: float, J_n: float, g: float, K1: float, K2: float, T: f
     - DOB: Y (z - a) = (1 - a) U + J g (b0 z + b1) Vm, tau_hat = Y - J g Vm;
     - servo and controller: U = J z^-1 R + tau_hat, R = -K1 Vm - K2 P (holding a pose).
     Returns -P (q_cmd - q at the sample, q_cmd fixed)."""
-    J, z, m = J_n, complex(math.cos(w * T), math.sin(w * T)), substeps
+    J, z, m = J_n, complex(math.cos(w * T), math.sin(w * T)), pll_steps
     dt = T / m
     kp, ki = 2.0 * pll_bw * dt, pll_bw * pll_bw * dt
     A = np.array([[1 - kp, (1 - kp) * dt], [-ki, 1 - ki * dt]], complex)
@@ -122,12 +122,13 @@ def run_config(view) -> dict | None:
 
 def theory(cfg: dict, j: int, w: np.ndarray, period: float, dob: bool) -> tuple[np.ndarray, np.ndarray]:
     """Joint j's (q_cmd - q) / tau_dis at w: the sampled loop's (`discrete_response`) and eq.
-    (17)'s, with the gains, g, J_n, substeps and PLL bandwidth of the run's config `cfg`."""
+    (17)'s, with the gains, g, J_n, PLL steps and bandwidth of the run's config `cfg`."""
     ctl, emu = cfg.get("control") or {}, cfg.get("emulator") or {}
     jc = (cfg.get("joints") or [{}] * (j + 1))[j]
     J_n, g = float(jc["J_n"]), float(jc.get("g", 700.0))
     K1, K2 = float(ctl.get("K1", 90.0)), float(ctl.get("K2", 2000.0))
-    disc = np.array([discrete_response(float(x), J_n, g, K1, K2, period, int(emu.get("substeps", 4)),
+    pll_steps = int(emu.get("pll_substeps") or emu.get("substeps", 4))
+    disc = np.array([discrete_response(float(x), J_n, g, K1, K2, period, pll_steps,
                                        float(emu.get("pll_bandwidth", 2000.0)), dob) for x in w])
     return disc, eq17_response(w, J_n, g, K1, K2, dob)
 

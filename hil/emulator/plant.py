@@ -80,9 +80,10 @@ class Plant:
         self.v = np.zeros(self.n)
         self.a = np.zeros(self.n)
         self.substeps = cfg.emulator.substeps
+        self.pll_per_substep = cfg.emulator.pll_steps // self.substeps  # the PLL's steps in each substep
         self.T = cfg.period_s
         self.t = 0.0
-        # drive-side encoder PLL (ODrive's estimator): kp = 2 bw, ki = kp^2 / 4, run every substep
+        # drive-side encoder PLL (ODrive's estimator): kp = 2 bw, ki = kp^2 / 4, run `pll_steps` times a period
         self.pll_kp = 2.0 * cfg.emulator.pll_bandwidth
         self.pll_ki = 0.25 * self.pll_kp ** 2
         self.rev_per_rad = self.dirn * self.gear / TWO_PI  # joint rad -> motor rev
@@ -151,10 +152,13 @@ class Plant:
                           self.ripple_phase.tolist(), self.visc.tolist(), self.coul.tolist(),
                           (1.0 / self.v_eps).tolist()))
         enc = list(zip(self._counts_k.tolist(), self.enc_offset.tolist(), self.cpr.tolist()))
-        kp, ki = dt * self.pll_kp, dt * self.pll_ki
+        r = self.pll_per_substep
+        dt_pll = dt / r
+        kp, ki = dt_pll * self.pll_kp, dt_pll * self.pll_ki
         pll_pos, pll_vel = self.pll_pos.tolist(), self.pll_vel.tolist()
         q, v = self.q.tolist(), self.v.tolist()
         for _ in range(self.substeps):
+            q_start, q_start_list = self.q, q
             while self.payload_changes and self.payload_changes[0].at_s <= self.t:
                 change = self.payload_changes.pop(0)
                 self._set_payload(change.mass, change.com)
@@ -181,12 +185,20 @@ class Plant:
                 self.q = pin.integrate(m, self.q, self.v * dt)
                 q = self.q.tolist()
             self.t += dt
-            counts_noise = noise.normal(0.0, self.enc_noise) if noise is not None else no_noise
-            for i, ((ck, off, cpr), qi, cn) in enumerate(zip(enc, q, counts_noise)):  # the drive's PLL
-                pll_pos[i] += dt * pll_vel[i]
-                err = (math.floor(qi * ck + off + cn) - off) / cpr - pll_pos[i]  # as encoder_rev(), noisy
-                pll_pos[i] += kp * err
-                pll_vel[i] += ki * err
+            for step in range(1, r + 1):  # the drive's PLL, r steps a substep; q moves at v over it
+                if step == r:
+                    q_pll = q
+                elif simple_q:
+                    h = step * dt_pll
+                    q_pll = [qi + h * vi for qi, vi in zip(q_start_list, v)]
+                else:
+                    q_pll = pin.integrate(m, q_start, self.v * (step * dt_pll)).tolist()
+                counts_noise = noise.normal(0.0, self.enc_noise) if noise is not None else no_noise
+                for i, ((ck, off, cpr), qi, cn) in enumerate(zip(enc, q_pll, counts_noise)):
+                    pll_pos[i] += dt_pll * pll_vel[i]
+                    err = (math.floor(qi * ck + off + cn) - off) / cpr - pll_pos[i]  # as encoder_rev(), noisy
+                    pll_pos[i] += kp * err
+                    pll_vel[i] += ki * err
         self.pll_pos, self.pll_vel = np.array(pll_pos), np.array(pll_vel)
         self.a = a
 

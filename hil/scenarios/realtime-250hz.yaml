@@ -7,4 +7,5 @@ description: >
   benchmarks/README.md). --lockstep and --engine inproc give the 1 kHz figures on any machine.
 period_s: 0.004
 emulator:
-  substeps: 16  # the drive's 2000 rad/s encoder PLL stays stable at 250 us a substep
+  substeps: 8  # integration at 500 us: the figures of 16 substeps (benchmarks/README.md)
+  pll_substeps: 16  # the drive's 2000 rad/s encoder PLL stays stable at 250 us a step
