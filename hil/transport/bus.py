@@ -262,8 +262,11 @@ def _socketcan_class() -> type:
     return _socketcan_cls
 
 
-def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None, rcvbuf: int = RCVBUF) -> can.BusABC:
-    """`rcvbuf` sizes the kernel receive queue on our own backends (udp, socketcan)."""
+def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None, rcvbuf: int = RCVBUF,
+             error_frames: bool = True) -> can.BusABC:
+    """`rcvbuf` sizes the kernel receive queue on our own backends (udp, socketcan).
+    `error_frames=False`: socketcan sets no error mask on the socket, so the kernel never
+    wakes it for a controller's error frames (an error storm repeats at the bus's pace)."""
     try:
         if rb.backend == "udp":
             return can.Bus(interface="hil_udp", channel=rb.channel, port=rb.port, fd=rb.fd,
@@ -273,7 +276,8 @@ def open_bus(rb: ResolvedBus, can_filters: list[dict] | None = None, rcvbuf: int
                 raise BusError(f"{rb.name} bus: this kernel has no SocketCAN (AF_CAN); use --bus udp "
                                "or run `hil doctor`")
             ensure_vcan(rb.channel, rb.fd)
-            return _socketcan_class()(channel=rb.channel, fd=rb.fd, can_filters=can_filters, rcvbuf=rcvbuf)
+            return _socketcan_class()(channel=rb.channel, fd=rb.fd, can_filters=can_filters, rcvbuf=rcvbuf,
+                                      ignore_rx_error_frames=not error_frames)
         kw = {"bitrate": rb.bitrate}
         if rb.fd and rb.data_bitrate:
             kw.update(fd=True, data_bitrate=rb.data_bitrate)
@@ -294,8 +298,9 @@ def exact_filters(ids: list[int]) -> list[dict]:
 
 def open_for(rb: ResolvedBus, ids: list[int] | None = None, rcvbuf: int = RCVBUF) -> can.BusABC:
     """Open one of a run's buses, with exact-ID receive filters when `ids` is given (a core's
-    subscriptions): the kernel then wakes a node only for the frames it takes."""
-    return open_bus(rb, None if ids is None else exact_filters(ids), rcvbuf)
+    subscriptions): the kernel then wakes a node only for the frames it takes, and for no
+    error frame. Without `ids` (the recorder: all traffic), error frames too, to count."""
+    return open_bus(rb, None if ids is None else exact_filters(ids), rcvbuf, error_frames=ids is None)
 
 
 def open_send_only(rb: ResolvedBus) -> can.BusABC:

@@ -194,6 +194,22 @@ def send_error_frames(res):
         res["sent"] = ERROR_FRAMES
     except OSError as e:
         res["error"] = str(e)
+    # which sockets take error frames: the kernel lists them (net/can/proc.c), one line each
+    # ("device can_id can_mask function userdata matches ident"); the most seen per device
+    most: dict[str, int] = {}
+    while not res.get("run_over"):
+        try:
+            lines = Path("/proc/net/can/rcvlist_err").read_text().splitlines()
+        except OSError as e:
+            res["rcvlist_error"] = str(e)
+            break
+        now: dict[str, int] = {}
+        for f in map(str.split, lines):
+            if len(f) >= 7 and f[0].startswith("vcan"):
+                now[f[0]] = now.get(f[0], 0) + 1
+        most = {d: max(most.get(d, 0), now.get(d, 0)) for d in {*most, *now}}
+        time.sleep(0.1)
+    res["error_receivers"] = most
 
 
 @step("up")
@@ -223,10 +239,11 @@ def _():
         cd.kill()
         cd.wait()
     dump.close()
+    err["run_over"] = True
     links = {n: {k: (Path("/sys/class/net") / n / k).read_text().strip()
                  for k in ("mtu", "tx_queue_len", "operstate", "flags")} for n in ifaces()}
     t.join()
-    te.join(1.0)
+    te.join(5.0)
     R["doctor"], R["nonroot"] = side["doctor"], side["nonroot"]
     return {"ifaces_before": before, "candump_started": started, "candump_rc": cd.returncode,
             "error_frames": err,
@@ -562,6 +579,15 @@ def test_error_frames_on_the_real_stack_are_counted_and_never_logged(vm):
     assert all(n == 0 for bus, n in counts.items() if bus != BUS_OF["vcan1"]), counts
     assert rep["frames"]["error_frames"] == sent["sent"], rep["frames"]
     assert not [k for k in _mcap_frames(path) if k[:2] == (BUS_OF["vcan1"], 0x20)], "logged as data"  # CAN_ERR_ACK
+
+
+def test_only_the_recorder_takes_error_frames(vm):
+    """The control nodes' sockets set no error mask, so an error storm never wakes a servo,
+    the controller or the emulator: the kernel's own list of error-frame receivers holds one
+    socket on each of the run's vcans while the bench runs, the recorder's (which counts them)."""
+    err = _step(vm, "up")["error_frames"]
+    assert "rcvlist_error" not in err, err
+    assert err["error_receivers"] == {ifname: 1 for ifname in BUS_OF}, err
 
 
 def _candump_vs_mcap(vm) -> tuple[collections.Counter, collections.Counter]:
