@@ -19,7 +19,8 @@ from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
 from hil.transport.bus import open_for, recv_frame, send_frame
 
-BATCH_S = 0.002
+BATCH_S = 0.010  # between two polls at most; its own NodeStatus (every 10 ms) sets the pace. A wake-up
+# costs the recorder about 0.3 ms on the 2-core VM, cold caches included (benchmarks/README.md)
 POLL_MAX = 512  # frames per bus and poll: a starved recorder still beats within the timeout
 RCVBUF = 64 * 1024 * 1024  # per bus: about 14 s of the control bus (832 B a frame queued) if starved
 DRAIN_S = 1.0  # after the run's own frames, until the buses are quiet and at most this long (real drives never are)
@@ -125,8 +126,8 @@ class RecorderNode(Node):
             # Poll on a timer, never block on the buses: a frame that wakes a sleeping reader
             # makes its sender pay for the wake-up (20-50 us on this VM, in the control loop).
             # Frames wait in the kernel meanwhile, with their kernel timestamps.
-            if not self._poll(0.0)[1]:  # caught up: let the next batch gather
-                time.sleep(BATCH_S)
+            if not self._poll(0.0)[1]:  # caught up: let the next batch gather, until the next NodeStatus
+                self.clock.sleep_until(min(self.clock.now() + BATCH_S, self.core.next_wakeup()))
             self._progress()
             if self.status.due():
                 self.status.beat(**self.core.status())
