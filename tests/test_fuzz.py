@@ -5,6 +5,7 @@ exactly what a clean run with the same data ID carries)."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -70,9 +71,9 @@ FUZZER = """
                     kind = "corrupt"
             if kind != "message":
                 sent[kind] += 1
-            if i % 40 == 0:
+            if i % 40 == 0:  # data[6..7]: the error counters, here a count of our own
                 drive.send(can.Message(arbitration_id=0x021, is_error_frame=True, is_extended_id=False,
-                                       data=bytes(8)))
+                                       data=bytes([0, 0, 0, 0, 0, 0, sent["error_frames"], 0x80])))
                 sent["error_frames"] += 1
             if i % 2:
                 time.sleep(0.001)
@@ -112,6 +113,18 @@ def test_random_frames_on_the_control_bus_are_counted_and_never_applied(tmp_path
     # the error frames are counted as such, on their bus, and never logged as a frame (a Heartbeat)
     assert f["error_frames"] == rep["buses"]["drive"]["error_frames"] == sent["error_frames"] == 30
     assert ref["frames"]["error_frames"] == 0
+    # and logged apart, each with its class bits named and its data, read by the mcap library
+    from mcap.reader import make_reader
+
+    with open(fuzzed["log"], "rb") as fh:
+        msgs = [(ch.topic, msg.log_time, msg.data) for _, ch, msg in make_reader(fh).iter_messages()]
+    errs = [(topic, t, json.loads(data)) for topic, t, data in msgs if topic.startswith("/hil/errors/")]
+    assert {topic for topic, _, _ in errs} == {"/hil/errors/drive"}, errs[:3]
+    assert [e for _, _, e in errs] == [{"can_id": 0x021, "classes": ["tx_timeout", "no_ack"],
+                                        "data": [0, 0, 0, 0, 0, 0, i, 0x80]} for i in range(30)]
+    times = [t for _, t, _ in errs]
+    frames = [t for topic, t, _ in msgs if topic == "/can/drive"]  # on the frames' clock, among them
+    assert times == sorted(times) and min(frames) < times[0] and times[-1] < max(frames), times
     # the figures are those of the clean run: nothing malformed was decoded
     assert rep["deviation"] == ref["deviation"]
     assert rep["dob"] == ref["dob"]

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.logfile.names import errors_topic
+
 
 def frame_bits(n_bytes: int, is_fd: bool, is_ext: bool, nominal: int, data_rate: int | None,
                stuffing: str = "worst") -> float:
@@ -363,7 +365,7 @@ def bus_load(view, warnings: list[str]) -> dict[str, dict]:
         if buses[bus]["error_frames"]:
             warnings.append(f"{bus} bus: {buses[bus]['error_frames']} error frames (its CAN controllers' reports "
                             "of bus errors: no ACK, bit or stuff errors, error passive, bus off); counted, not "
-                            "logged as frames")
+                            f"logged as frames, each on {errors_topic(bus)} with its classes")
         if peak > 100.0:
             warnings.append(f"{bus} bus would be over 100 % on real hardware (peak {peak:.0f} % in 10 ms "
                             "windows); vcan and udp hide this")

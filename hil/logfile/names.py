@@ -12,6 +12,7 @@ RAW_PREFIX = "/can/"  # /can/<bus>: one JSON message per raw frame
 DBC_PREFIX = "/dbc/"  # /dbc/<bus>/<Message>: decoded signals
 PACKED_PREFIX = "/hil/packed/"  # /hil/packed/<bus>: the same frames, columnar (see hil.logfile.packed)
 EVENTS_TOPIC = "/hil/events"
+ERRORS_PREFIX = "/hil/errors/"  # /hil/errors/<bus>: the CAN controllers' error frames, one JSON message each
 
 # metadata records
 RUN_METADATA = "hil.run"  # versions, backends, mode, period, seed, config hash, cycles, ...
@@ -64,6 +65,22 @@ EVENT_SCHEMA = {
     "properties": {"event": {"type": "string"}, "node": {"type": "string"}, "cycle": {"type": "integer"},
                    "message": {"type": "string"}},
 }
+
+
+ERROR_FRAME_SCHEMA = {
+    "type": "object",
+    "title": "hil.CanErrorFrame",
+    "properties": {
+        "can_id": {"type": "integer", "description": "the error class bits (linux/can/error.h), without CAN_ERR_FLAG"},
+        "classes": {"type": "array", "items": {"type": "string"}, "description": "the classes the bits name"},
+        "data": {"type": "array", "items": {"type": "integer", "minimum": 0, "maximum": 255},
+                 "description": "the class details and error counters"},
+    },
+}
+
+
+def errors_topic(bus: str) -> str:
+    return ERRORS_PREFIX + bus
 
 
 def raw_topic(bus: str) -> str:

@@ -30,3 +30,17 @@ class Frame:
         flags = "".join(c for c, on in (("x", self.is_extended_id), ("f", self.is_fd), ("b", self.bitrate_switch),
                                         ("r", self.is_remote_frame)) if on)
         return f"Frame(0x{self.arbitration_id:X}{' ' + flags if flags else ''} [{self.dlc}] {bytes(self.data).hex()})"
+
+
+# An error frame's class bits (linux/can/error.h): set in its can_id where a frame's ID would
+# be; its 8 data bytes refine them (data[1] the controller's state, data[2..3] the protocol
+# violation, data[6..7] the error counters).
+CAN_ERR_FLAG = 0x20000000
+ERROR_CLASSES = {0x001: "tx_timeout", 0x002: "lost_arbitration", 0x004: "controller", 0x008: "protocol",
+                 0x010: "transceiver", 0x020: "no_ack", 0x040: "bus_off", 0x080: "bus_error",
+                 0x100: "restarted", 0x200: "counters"}
+
+
+def error_classes(can_id: int) -> list[str]:
+    """The classes an error frame's can_id reports, in bit order (linux/can/error.h)."""
+    return [name for bit, name in ERROR_CLASSES.items() if can_id & bit]

@@ -32,7 +32,8 @@ def queued_frames(bus: can.BusABC, limit: int) -> list[RawFrame]:
     """Up to `limit` frames already queued, as `LoopbackUdpBus.recv_frames` gives them: in bulk
     where the backend can (hil_udp), else one at a time through the transport's edge. Error
     frames (a CAN controller's reports, not traffic) are skipped and counted on the bus
-    (`error_frames`), never logged as a frame of their class bits' ID."""
+    (`error_frames`), never logged as a frame of their class bits' ID (the recorder logs them
+    apart, on `/hil/errors/<bus>`)."""
     bulk = getattr(bus, "recv_frames", None)
     if bulk is not None:
         return bulk(limit)
@@ -76,6 +77,8 @@ class RecorderNode(Node):
         # a large queue: under --rt the loop's SCHED_FIFO nodes come first, and on a loaded
         # machine the recorder can fall seconds behind before it catches up
         self.bus = {name: open_for(rb, rcvbuf=RCVBUF) for name, rb in self.spec.buses.items()}
+        for b in self.bus.values():
+            b.error_log = []  # the error frames its receive path skips, kept for the log (`skipped_error`)
         self._buses += list(self.bus.values())
         self.core = RecorderCore(self.spec, open_log(self.spec, self.path))
         self.rec = self.core.rec
@@ -90,9 +93,14 @@ class RecorderNode(Node):
         for name in names:
             # bounded, so a recorder that falls behind still beats its heartbeat; what it
             # cannot take stays queued (and a kernel drop would be counted)
-            frames = queued_frames(self.bus[name], POLL_MAX)
+            bus = self.bus[name]
+            frames = queued_frames(bus, POLL_MAX)
             for frame in frames:
                 record(name, *frame)
+            if bus.error_log:
+                for err in bus.error_log:
+                    self.rec.record_error(name, *err)
+                bus.error_log.clear()
             n += len(frames)
             if len(frames) == POLL_MAX:
                 full.append(frames[-1][0])

@@ -35,6 +35,7 @@ from hil import config as config_mod
 from hil.logfile.model import RawFrame
 from hil.logfile.names import (
     CONFIG_YAML,
+    ERROR_FRAME_SCHEMA,
     EVENT_SCHEMA,
     EVENTS_TOPIC,
     LOCKSTEP,
@@ -45,12 +46,13 @@ from hil.logfile.names import (
     STATS_METADATA,
     bus_dbc,
     dbc_topic,
+    errors_topic,
     packed_topic,
     raw_topic,
 )
 from hil.logfile.packed import PACKED_BATCH, PACKED_ENCODING, PACKED_LAYOUT, PackedBatch
 from hil.protocol.codec import _Codec, crc_ok, dbc_text
-from hil.protocol.frame import Frame
+from hil.protocol.frame import Frame, error_classes
 from hil.runtime.spec import BenchSpec
 
 
@@ -95,7 +97,7 @@ class BusStats:
     requests: int = 0  # RTR (or empty) requests for a drive's message: no payload to decode
     kernel_dropped: int = 0
     unrecorded_at_stop: int = 0  # still queued when the final drain ended (a lagging recorder)
-    error_frames: int = 0  # the CAN controllers' error reports (socketcan's error frames): counted, not logged
+    error_frames: int = 0  # the CAN controllers' error reports (socketcan's error frames): counted, logged apart
 
     def lost(self) -> int:
         """Frames on the bus that are not in the log."""
@@ -144,6 +146,7 @@ class MCAPRecorder:
                     self._channel(dbc_topic(name, m.name), self._schema(f"dbc.{m.name}", _signal_schema(m))),
                     tmpl, names.index("Cycle") if m.name == "SimTick" else None)  # SimTick: lockstep progress
         self._routes: dict[tuple, tuple] = {}  # per kind of frame: its stats, batch, channels, raw JSON head
+        self._errors: dict[str, object] = {}  # per bus with error frames, its channel (made at its first)
         self._w.write_metadata(RUN_METADATA, metadata)
         now = time.time_ns()
         for fname, (media, data) in attachments.items():
@@ -191,6 +194,17 @@ class MCAPRecorder:
         chan_log((tmpl % values).encode(), log_time=t)
         if tick_at is not None:
             self.last_tick = int(values[tick_at])
+
+    def record_error(self, bus_name: str, t: int, class_bits: int, data: bytes) -> None:
+        """One error frame (a CAN controller's report, not traffic) received at `t` (ns), on
+        `/hil/errors/<bus>`: its class bits, their names and its data. Its bus's transport
+        counts it (`error_frames` in the stats)."""
+        chan = self._errors.get(bus_name)
+        if chan is None:
+            chan = self._errors[bus_name] = self._channel(
+                errors_topic(bus_name), self._schema(ERROR_FRAME_SCHEMA["title"], ERROR_FRAME_SCHEMA))
+        chan.log(json.dumps({"can_id": class_bits, "classes": error_classes(class_bits),
+                             "data": list(data)}).encode(), log_time=t)
 
     def _route(self, bus_name: str, frame_id: int, is_extended: bool, is_fd: bool, brs: bool, n: int) -> tuple:
         """Everything `record_frame` needs for one kind of frame, looked up once: its stats,

@@ -24,7 +24,7 @@ import can
 from hil.config import BusConfig
 from hil.errors import BusError
 from hil.logfile.names import bus_kind
-from hil.protocol.frame import Frame
+from hil.protocol.frame import CAN_ERR_FLAG, Frame
 
 CAN_FD_MTU = 72
 CAN_MTU = 16
@@ -68,10 +68,15 @@ def recv_frame(bus: can.BusABC, timeout: float | None) -> Frame | None:
     return own(timeout) if own is not None else recv_converted(bus, timeout)
 
 
-def skipped_error(bus: can.BusABC) -> None:
+def skipped_error(bus: can.BusABC, t_ns: int, class_bits: int, data: bytes) -> None:
     """Count an error frame a receive path skipped, on the bus object (`error_frames`: the udp
-    backend has it; any other python-can bus gets it at its first)."""
+    backend has it; any other python-can bus gets it at its first), and keep it, received at
+    `t_ns` with its class bits and data, where the bus has an `error_log` (the recorder's
+    buses: it logs them)."""
     bus.error_frames = getattr(bus, "error_frames", 0) + 1
+    log = getattr(bus, "error_log", None)
+    if log is not None:
+        log.append((t_ns, class_bits, bytes(data)))
 
 
 def recv_converted(bus: can.BusABC, timeout: float | None) -> Frame | None:
@@ -83,7 +88,8 @@ def recv_converted(bus: can.BusABC, timeout: float | None) -> Frame | None:
             return None
         if not msg.is_error_frame:
             return from_message(msg)
-        skipped_error(bus)
+        skipped_error(bus, int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns(),
+                      msg.arbitration_id & ~CAN_ERR_FLAG, msg.data)
         if deadline is not None:
             timeout = max(0.0, deadline - time.monotonic())
 

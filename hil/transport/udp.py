@@ -236,12 +236,18 @@ class LoopbackUdpBus(BusABC):
             if exact is not None and (d[b"arbitration_id"], d[b"is_extended_id"]) not in exact:
                 continue
             if skip_errors and d[b"is_error_frame"]:  # see `hil.transport.bus.recv_frame`
-                self.error_frames += 1
+                self._skipped_error(d)
                 continue
             t_ns = d[b"t_ns"]
             if t_ns is not None:
                 d[b"timestamp"] = t_ns * 1e-9
             return d
+
+    def _skipped_error(self, d: dict) -> None:
+        from hil.transport.bus import skipped_error
+
+        t_ns = d[b"t_ns"] if d[b"t_ns"] is not None else int(d[b"timestamp"] * 1e9)
+        skipped_error(self, t_ns, d[b"arbitration_id"], d[b"data"])
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         d = self._next(timeout)
@@ -279,7 +285,7 @@ class LoopbackUdpBus(BusABC):
             except BlockingIOError:
                 break
             if d is not None and d[b"is_error_frame"]:
-                self.error_frames += 1
+                self._skipped_error(d)
             elif d is not None:
                 t_ns = d[b"t_ns"] if d[b"t_ns"] is not None else int(d[b"timestamp"] * 1e9)
                 out.append((t_ns, d[b"arbitration_id"], d[b"is_extended_id"], d[b"is_fd"], d[b"bitrate_switch"],

@@ -579,6 +579,14 @@ def test_error_frames_on_the_real_stack_are_counted_and_never_logged(vm):
     assert all(n == 0 for bus, n in counts.items() if bus != BUS_OF["vcan1"]), counts
     assert rep["frames"]["error_frames"] == sent["sent"], rep["frames"]
     assert not [k for k in _mcap_frames(path) if k[:2] == (BUS_OF["vcan1"], 0x20)], "logged as data"  # CAN_ERR_ACK
+    # logged apart, on their bus's error topic, class bits named, read by the mcap library
+    from mcap.reader import make_reader
+
+    with path.open("rb") as fh:
+        errs = [(ch.topic, json.loads(msg.data)) for _, ch, msg in make_reader(fh).iter_messages()
+                if ch.topic.startswith("/hil/errors/")]
+    assert errs == [(f"/hil/errors/{BUS_OF['vcan1']}", {"can_id": 0x020, "classes": ["no_ack"],  # CAN_ERR_ACK
+                                                        "data": [0] * 8})] * sent["sent"], errs[:3]
 
 
 def test_only_the_recorder_takes_error_frames(vm):
