@@ -112,6 +112,8 @@ def test_random_frames_on_the_control_bus_are_counted_and_never_applied(tmp_path
     assert f["lost"] == 0 and ref["frames"]["malformed"] == ref["frames"]["corrupt"] == 0
     # the error frames are counted as such, on their bus, and never logged as a frame (a Heartbeat)
     assert f["error_frames"] == rep["buses"]["drive"]["error_frames"] == sent["error_frames"] == 30
+    classes = rep["buses"]["drive"]["error_classes"]  # from the log's /hil/errors/drive, per class
+    assert {k: n for k, n in classes.items() if n} == {"tx_timeout": 30, "no_ack": 30} and classes["bus_off"] == 0
     assert ref["frames"]["error_frames"] == 0
     # and logged apart, each with its class bits named and its data, read by the mcap library
     from mcap.reader import make_reader
@@ -138,3 +140,11 @@ def test_random_frames_on_the_control_bus_are_counted_and_never_applied(tmp_path
     failed = [ln for ln in r.stdout.splitlines() if ln.startswith("FAIL")]
     assert r.returncode == 1 and len(failed) == 1 and failed[0].startswith("FAIL frames.corrupt"), r.stdout
     assert "Traceback" not in r.stderr
+    # and a CI gate on the error classes: no bus-off anywhere holds, no missing ACK does not
+    gate = tmp_path / "errors.yaml"
+    gate.write_text('- {key: "buses.*.error_classes.bus_off", op: "==", value: 0}\n'
+                    '- {key: "buses.drive.error_classes.no_ack", op: "==", value: 0}\n')
+    r = run_hil("check", fuzzed["log"], "--limits", str(gate), timeout=120)
+    failed = [ln for ln in r.stdout.splitlines() if ln.startswith("FAIL")]
+    assert r.returncode == 1 and len(failed) == 1 and "buses.drive.error_classes.no_ack" in failed[0], r.stdout
+    assert "30" in failed[0], failed

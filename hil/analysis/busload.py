@@ -8,6 +8,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from hil.logfile.names import errors_topic
+from hil.protocol.frame import ERROR_CLASSES
+
+
+def error_class_counts(errors) -> dict[str, int]:
+    """How many of a bus's error frames, (t_ns, class bits, data) each, report each class, every
+    class in linux/can/error.h's order (a frame may report several; a gate reads a zero)."""
+    return {name: sum(1 for _, bits, _ in errors if bits & bit) for bit, name in ERROR_CLASSES.items()}
 
 
 def frame_bits(n_bytes: int, is_fd: bool, is_ext: bool, nominal: int, data_rate: int | None,
@@ -358,14 +365,17 @@ def bus_load(view, warnings: list[str]) -> dict[str, dict]:
                       "kernel_dropped": int(log.stats.get(bus, {}).get("kernel_dropped", 0)),
                       "unrecorded_at_stop": int(log.stats.get(bus, {}).get("unrecorded_at_stop", 0)),
                       "error_frames": int(log.stats.get(bus, {}).get("error_frames", 0)),
+                      "error_classes": error_class_counts(log.error_frames.get(bus, ())),
                       "over_capacity": peak > 100.0}
         if buses[bus]["unrecorded_at_stop"]:
             warnings.append(f"{bus} bus: {buses[bus]['unrecorded_at_stop']} frames were still queued when the "
                             "recorder stopped (it lagged behind the bus); they are not in the log")
         if buses[bus]["error_frames"]:
+            classes = ", ".join(f"{name} {n}" for name, n in buses[bus]["error_classes"].items() if n)
             warnings.append(f"{bus} bus: {buses[bus]['error_frames']} error frames (its CAN controllers' reports "
-                            "of bus errors: no ACK, bit or stuff errors, error passive, bus off); counted, not "
-                            f"logged as frames, each on {errors_topic(bus)} with its classes")
+                            "of bus errors: no ACK, bit or stuff errors, error passive, bus off"
+                            f"{'; ' + classes if classes else ''}); counted, not logged as frames, each on "
+                            f"{errors_topic(bus)}")
         if peak > 100.0:
             warnings.append(f"{bus} bus would be over 100 % on real hardware (peak {peak:.0f} % in 10 ms "
                             "windows); vcan and udp hide this")

@@ -55,6 +55,8 @@ class Log:
     damaged: list[DamagedChunk] = field(default_factory=list)
     t0_ns: int = 0  # log time of the first message of the file (0 when unknown)
     unparsed: dict[str, int] = field(default_factory=dict)  # per topic, messages that do not parse: skipped
+    # per bus, its error frames from /hil/errors/<bus>: (receive time ns, class bits, data)
+    error_frames: dict[str, list[tuple[int, int, bytes]]] = field(default_factory=dict)
 
     def damage_report(self) -> dict | None:
         """The `integrity` section of the report, or None for an intact log (whose report then

@@ -96,7 +96,7 @@ def packed_topic(bus: str) -> str:
 
 
 def bus_of(topic: str) -> str:
-    """The bus of a /can/<bus> or /hil/packed/<bus> topic."""
+    """The bus of a /can/<bus>, /hil/packed/<bus> or /hil/errors/<bus> topic."""
     return topic.rsplit("/", 1)[1]
 
 

@@ -23,7 +23,8 @@ import numpy as np
 
 from hil.errors import HilError
 from hil.logfile.model import DamagedChunk, Frames, Log
-from hil.logfile.names import EVENTS_TOPIC, PACKED_PREFIX, RAW_PREFIX, RUN_METADATA, STATS_METADATA, bus_of
+from hil.logfile.names import (ERRORS_PREFIX, EVENTS_TOPIC, PACKED_PREFIX, RAW_PREFIX, RUN_METADATA,
+                               STATS_METADATA, bus_of)
 from hil.logfile.packed import PACKED_ENCODING, frames_from_packed
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -255,18 +256,23 @@ def _load_indexed(path: Path, fh, summary, progress: Progress | None) -> Log:
     packed_msgs: list[tuple[str, memoryview]] = []
     raw: dict[str, dict[int, list]] = {}
     damaged: list[DamagedChunk] = []
-    want = [EVENTS_TOPIC, *(packed or [t for t in topics if t.startswith(RAW_PREFIX)])]
+    want = [EVENTS_TOPIC, *(t for t in topics if t.startswith(ERRORS_PREFIX)),
+            *(packed or [t for t in topics if t.startswith(RAW_PREFIX)])]
     unparsed: dict[str, int] = {}
+    errors: dict[str, list] = {}
     for topic, log_time, data in _indexed_messages(fh, summary, want, damaged, progress):
         if topic == EVENTS_TOPIC:
             _add_event(events, unparsed, log_time, bytes(data))
+        elif topic.startswith(ERRORS_PREFIX):
+            _add_error(errors, unparsed, topic, log_time, bytes(data))
         elif packed:
             packed_msgs.append((bus_of(topic), data))  # a view into its chunk
         else:
             _add_raw(raw, unparsed, topic, log_time, bytes(data))
     events.sort(key=lambda e: e["t"])
     log = Log(path, meta, stats, att, events, damaged=damaged,
-              t0_ns=min(ci.message_start_time for ci in summary.chunk_indexes), unparsed=unparsed)
+              t0_ns=min(ci.message_start_time for ci in summary.chunk_indexes), unparsed=unparsed,
+              error_frames=errors)
     if not packed:
         log.buses = _frames_from_rows(raw)
         return log
@@ -302,6 +308,18 @@ def _add_event(events: list, unparsed: dict, log_time: int, data: bytes) -> None
         unparsed[EVENTS_TOPIC] = unparsed.get(EVENTS_TOPIC, 0) + 1
         return
     events.append({"t": log_time, **ev})
+
+
+def _add_error(errors: dict, unparsed: dict, topic: str, log_time: int, data: bytes) -> None:
+    """One `/hil/errors/<bus>` error frame; one that is not such a record is counted in
+    `unparsed` and skipped."""
+    try:
+        d = json.loads(data)
+        row = (log_time, int(d["can_id"]), bytes(d["data"]))
+    except (ValueError, KeyError, TypeError):
+        unparsed[topic] = unparsed.get(topic, 0) + 1
+        return
+    errors.setdefault(bus_of(topic), []).append(row)
 
 
 def _add_raw(raw: dict, unparsed: dict, topic: str, log_time: int, data: bytes) -> None:
@@ -347,6 +365,7 @@ def _load_stream(path: Path, fh, size: int, progress: Progress | None) -> Log:
     stats: dict[str, dict] = {}
     att: dict[str, bytes] = {}
     events: list[dict] = []
+    errors: dict[str, list] = {}
     topics: dict[int, str] = {}
     damaged: list[DamagedChunk] = []
     unparsed: dict[str, int] = {}
@@ -364,6 +383,8 @@ def _load_stream(path: Path, fh, size: int, progress: Progress | None) -> Log:
             _add_raw(raw, unparsed, topic, rec.log_time, rec.data)
         elif topic == EVENTS_TOPIC:
             _add_event(events, unparsed, rec.log_time, rec.data)
+        elif topic.startswith(ERRORS_PREFIX):
+            _add_error(errors, unparsed, topic, rec.log_time, rec.data)
         if progress is not None and n_msgs % 4096 == 0:
             progress(fh.tell(), size)
 
@@ -415,7 +436,7 @@ def _load_stream(path: Path, fh, size: int, progress: Progress | None) -> Log:
     if not meta and not raw:
         raise HilError(f"{path}: not a bench log (no {RUN_METADATA} metadata and no /can channels)")
     log = Log(path, meta, stats, att, events, truncated=truncated, damaged=damaged, t0_ns=first_t,
-              unparsed=unparsed)
+              unparsed=unparsed, error_frames=errors)
     log.buses = _frames_from_rows(raw)
     return log
 

@@ -578,6 +578,7 @@ def test_error_frames_on_the_real_stack_are_counted_and_never_logged(vm):
     assert counts[BUS_OF["vcan1"]] == sent["sent"], counts
     assert all(n == 0 for bus, n in counts.items() if bus != BUS_OF["vcan1"]), counts
     assert rep["frames"]["error_frames"] == sent["sent"], rep["frames"]
+    assert {k: n for k, n in rep["buses"][BUS_OF["vcan1"]]["error_classes"].items() if n} == {"no_ack": sent["sent"]}
     assert not [k for k in _mcap_frames(path) if k[:2] == (BUS_OF["vcan1"], 0x20)], "logged as data"  # CAN_ERR_ACK
     # logged apart, on their bus's error topic, class bits named, read by the mcap library
     from mcap.reader import make_reader
