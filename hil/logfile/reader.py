@@ -23,8 +23,15 @@ import numpy as np
 
 from hil.errors import HilError
 from hil.logfile.model import DamagedChunk, Frames, Log
-from hil.logfile.names import (ERRORS_PREFIX, EVENTS_TOPIC, PACKED_PREFIX, RAW_PREFIX, RUN_METADATA,
-                               STATS_METADATA, bus_of)
+from hil.logfile.names import (
+    ERRORS_PREFIX,
+    EVENTS_TOPIC,
+    PACKED_PREFIX,
+    RAW_PREFIX,
+    RUN_METADATA,
+    STATS_METADATA,
+    bus_of,
+)
 from hil.logfile.packed import PACKED_ENCODING, frames_from_packed
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
