@@ -128,7 +128,7 @@ def test_a_time_on_the_cores_clock_in_an_event_is_logged_on_the_wall_clock():
     node.flush(core, {})
     [line] = [json.loads(x) for x in node.status.stream.getvalue().splitlines()]
     assert line["event"] == "schedule" and line["period_s"] == 0.001 and "t0" not in line
-    slack = 100_000  # ns: the two clocks' readings and rounding
+    slack = 5_000_000  # ns: a preemption between the conversion's two clock readings (but < the 10 ms sleep)
     assert wall_before + 2_000_000_000 - slack <= line["t0_wall_ns"] <= wall_after + 2_000_000_000 + slack
     assert not core.events  # reported once
 
