@@ -165,6 +165,44 @@ def test_the_generic_runner_polls_urgent_waits_at_the_nodes_priority_and_the_res
     assert json.loads(got) == [80, 55, 80, 55, 55]
 
 
+def _locked_kib() -> int:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmLck:"))
+
+
+def test_a_realtime_node_leaves_realtime_before_it_exits():
+    """--rt: while it runs a node is SCHED_FIFO with its memory locked; once `main` is through
+    (its last frames sent) it is a normal process, unlocked, so the kernel's teardown of its
+    address space at exit does not starve the nodes still running. In a child process."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            class Probe(Node):
+                name = "servo0"  # a realtime role
+
+                def run(self):
+                    self.seen = [os.sched_getscheduler(0), _locked_kib()]
+
+            node = Probe(status=Status("n", io.StringIO()), stop=StopFlag(install=False))
+            node.rt = True
+            node.main()
+            os.write(w, json.dumps([*node.seen, os.sched_getscheduler(0), _locked_kib()]).encode())
+        except BaseException:  # noqa: BLE001 - whatever it was, the child must end here
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w)
+    got = os.read(r, 4096)
+    os.close(r)
+    assert os.waitpid(pid, 0)[1] == 0
+    policy_run, locked_run, policy_after, locked_after = json.loads(got)
+    if policy_run != os.SCHED_FIFO or locked_run == 0:
+        pytest.skip("SCHED_FIFO or mlockall refused here")
+    assert (policy_after, locked_after) == (os.SCHED_OTHER, 0)
+
+
 def test_a_frame_arrives_on_the_nodes_clock():
     node = _node()
     now = node.clock.now()

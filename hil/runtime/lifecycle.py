@@ -371,3 +371,7 @@ class Node:
                 self.deactivate()
             finally:
                 self.shutdown()
+                if self.rt:
+                    from hil.runtime.realtime import leave_rt
+
+                    leave_rt()

@@ -55,3 +55,17 @@ def apply_rt(role: str) -> dict[str, str]:
     else:
         got["mlock"] = f"not locked ({os.strerror(ctypes.get_errno())}; raise RLIMIT_MEMLOCK)"
     return got
+
+
+def leave_rt() -> None:
+    """Back to a normal process, memory unlocked: for a node's exit, after its last frame.
+    The kernel frees a node's address space in its exit at its priority, tens of ms with
+    locked memory here: at SCHED_FIFO that starves the nodes still running (seen: the
+    emulator's heartbeats and the recorder's NodeStatus 45-80 ms late at every run's end, and a
+    drive's watchdog expiring on it)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (PermissionError, OSError):
+        pass
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    libc.munlockall()
