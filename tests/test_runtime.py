@@ -133,25 +133,17 @@ def test_a_time_on_the_cores_clock_in_an_event_is_logged_on_the_wall_clock():
     assert not core.events  # reported once
 
 
-def test_the_generic_runner_polls_urgent_waits_at_the_nodes_priority_and_the_rest_at_its_calm_one():
-    """--rt: a node with a `calm_priority` (the emulator's between samples) runs each `urgent`
-    wait and the poll after it at its own SCHED_FIFO priority, and the others at the calm one.
-    In a child process of its own, at SCHED_FIFO 80 where the kernel grants it."""
+def _in_child(fn):
+    """`fn()` in a forked child of its own (a realtime test must not change pytest's process):
+    its JSON result, or None where the kernel refused it realtime (PermissionError)."""
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: never returns into pytest
         code = 0
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
-            node = _node()
-            node.calm_priority = 55
-            core = Scripted([Wait(urgent=True), Wait(), Wait(urgent=True), Wait(until=node.clock.now()), Wait()])
-            core.poll = lambda now: (core.log.append(os.sched_getparam(0).sched_priority),
-                                     setattr(core, "done", not core.waits))
-            node.serve(core, {})
-            os.write(w, json.dumps(core.log).encode())
+            os.write(w, json.dumps(fn()).encode())
         except PermissionError:
-            os.write(w, b"refused")
+            os.write(w, b"null")
         except BaseException:  # noqa: BLE001 - whatever it was, the child must end here
             code = 1
         finally:
@@ -160,9 +152,27 @@ def test_the_generic_runner_polls_urgent_waits_at_the_nodes_priority_and_the_res
     got = os.read(r, 4096)
     os.close(r)
     assert os.waitpid(pid, 0)[1] == 0
-    if got == b"refused":
+    return json.loads(got)
+
+
+def test_the_generic_runner_polls_urgent_waits_at_the_nodes_priority_and_the_rest_at_its_calm_one():
+    """--rt: a node with a `calm_priority` (the emulator's between samples) runs each `urgent`
+    wait and the poll after it at its own SCHED_FIFO priority, and the others at the calm one.
+    In a child process of its own, at SCHED_FIFO 80 where the kernel grants it."""
+    def run():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
+        node = _node()
+        node.calm_priority = 55
+        core = Scripted([Wait(urgent=True), Wait(), Wait(urgent=True), Wait(until=node.clock.now()), Wait()])
+        core.poll = lambda now: (core.log.append(os.sched_getparam(0).sched_priority),
+                                 setattr(core, "done", not core.waits))
+        node.serve(core, {})
+        return core.log
+
+    got = _in_child(run)
+    if got is None:
         pytest.skip("SCHED_FIFO refused here")
-    assert json.loads(got) == [80, 55, 80, 55, 55]
+    assert got == [80, 55, 80, 55, 55]
 
 
 def _locked_kib() -> int:
@@ -174,30 +184,19 @@ def test_a_realtime_node_leaves_realtime_before_it_exits():
     """--rt: while it runs a node is SCHED_FIFO with its memory locked; once `main` is through
     (its last frames sent) it is a normal process, unlocked, so the kernel's teardown of its
     address space at exit does not starve the nodes still running. In a child process."""
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: never returns into pytest
-        code = 0
-        try:
-            class Probe(Node):
-                name = "servo0"  # a realtime role
+    class Probe(Node):
+        name = "servo0"  # a realtime role
 
-                def run(self):
-                    self.seen = [os.sched_getscheduler(0), _locked_kib()]
+        def run(self):
+            self.seen = [os.sched_getscheduler(0), _locked_kib()]
 
-            node = Probe(status=Status("n", io.StringIO()), stop=StopFlag(install=False))
-            node.rt = True
-            node.main()
-            os.write(w, json.dumps([*node.seen, os.sched_getscheduler(0), _locked_kib()]).encode())
-        except BaseException:  # noqa: BLE001 - whatever it was, the child must end here
-            code = 1
-        finally:
-            os._exit(code)
-    os.close(w)
-    got = os.read(r, 4096)
-    os.close(r)
-    assert os.waitpid(pid, 0)[1] == 0
-    policy_run, locked_run, policy_after, locked_after = json.loads(got)
+    def run():
+        node = Probe(status=Status("n", io.StringIO()), stop=StopFlag(install=False))
+        node.rt = True
+        node.main()
+        return [*node.seen, os.sched_getscheduler(0), _locked_kib()]
+
+    policy_run, locked_run, policy_after, locked_after = _in_child(run)
     if policy_run != os.SCHED_FIFO or locked_run == 0:
         pytest.skip("SCHED_FIFO or mlockall refused here")
     assert (policy_after, locked_after) == (os.SCHED_OTHER, 0)
