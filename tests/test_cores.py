@@ -238,6 +238,30 @@ def test_controller_realtime_runs_at_half_a_period_with_the_late_joint_stale():
     assert acc == ["AccRef_J0", "AccRef_J1"] and c.stale == 1  # joint 2 never heard from: none
 
 
+def test_controller_realtime_never_answers_a_joint_state_twice():
+    """A joint still late at the next cycle's cutoff gets no AccRef for the JointState it
+    answered already (its servo is a cycle on and would discard it as out of order); its
+    next JointState is answered again."""
+    sp = spec(lockstep=False)
+    c = ControllerCore(sp)
+    c.poll(0.0)
+    c.take()
+
+    def acc_refs():
+        return [(n, s["Counter"]) for n, s in decoded(sp.control, c.take()) if n.startswith("AccRef")]
+
+    for j in range(3):
+        feed(c, "control", joint_state(sp, j, 0), 1e-3)
+    assert acc_refs() == [("AccRef_J0", 0), ("AccRef_J1", 0), ("AccRef_J2", 0)]
+    feed(c, "control", joint_state(sp, 0, 1), 2e-3)
+    feed(c, "control", joint_state(sp, 1, 1), 2e-3)
+    c.poll(2e-3 + 0.5 * T)  # joint 2 late: cycle 1 runs without it
+    assert acc_refs() == [("AccRef_J0", 1), ("AccRef_J1", 1)] and c.stale == 1
+    feed(c, "control", joint_state(sp, 2, 2), 3e-3)
+    c.poll(3e-3 + 0.5 * T)
+    assert acc_refs() == [("AccRef_J2", 2)] and c.stale == 3
+
+
 def test_controller_waits_on_every_control_bus_and_takes_a_late_backlog_in_realtime():
     sp = spec(lockstep=False)
     c = ControllerCore(sp)

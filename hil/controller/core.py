@@ -9,7 +9,9 @@ joint (TorqueRef under a torque law) on that joint's control bus, the monitoring
   reported it or `T/2` after the first did, with the freshest state of the late joints;
   each late joint counts as a stale input.
 - AccRef_j carries the counter of the JointState_j it answers, so each servo matches its
-  own cycle even when real drives' cycles are offset; a joint not heard from yet gets none.
+  own cycle even when real drives' cycles are offset; a joint not heard from yet gets none,
+  and a late joint none again for a JointState already answered (its servo, a cycle on,
+  would discard it).
 
 A runner feeds `on_frame`, calls `poll(now)` after each frame and at `next_wakeup()`, and
 sends what `take()` gives.
@@ -54,6 +56,7 @@ class ControllerCore(Outbox):
         # per joint, as plain ints (checked on every frame, where numpy scalars cost more)
         self.counter = [-1] * self.n  # 8-bit counter of the freshest JointState
         self.kj = [-1] * self.n  # its full cycle, unwrapped
+        self.answered = [-1] * self.n  # the cycle of the JointState each joint's last AccRef answered
         self.k = -1  # the last cycle computed
         self.started = False  # a JointState has arrived: the run is on
         self.stopped = False  # a stop signal: the run ends at once (each servo holds on its own)
@@ -166,8 +169,9 @@ class ControllerCore(Outbox):
                                     ControllerInputs(self.q.copy(), self.qd.copy()))
         c = counter(k)
         ref, make = (out.acc_ref, cc.acc_ref) if out.tau_ref is None else (out.tau_ref, cc.torque_ref)
-        for j in range(self.n):
-            if self.counter[j] >= 0:
+        for j, kj in enumerate(self.kj):
+            if kj > self.answered[j]:
+                self.answered[j] = kj
                 self.emit(self.bus_of[j], make(j, float(ref[j]), self.counter[j]))
         if out.q_cmd is not None:
             for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd):
