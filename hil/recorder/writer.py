@@ -54,6 +54,7 @@ from hil.logfile.packed import PACKED_BATCH, PACKED_ENCODING, PACKED_LAYOUT, Pac
 from hil.protocol.codec import _Codec, crc_ok, dbc_text
 from hil.protocol.frame import Frame, error_classes
 from hil.runtime.spec import BenchSpec
+from hil.transport.bus import stamp_ns
 
 
 def _json_template(msg) -> tuple[tuple[str, ...], str]:
@@ -106,8 +107,7 @@ class BusStats:
 
 def frame_of(msg: Frame) -> RawFrame:
     """A received Frame as `record_frame` takes it; one without a receive time is stamped now."""
-    t = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
-    return t, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch, bytes(msg.data)
+    return stamp_ns(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch, bytes(msg.data)
 
 
 class MCAPRecorder:
@@ -163,9 +163,7 @@ class MCAPRecorder:
         return foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._ctx).base
 
     def record(self, bus_name: str, msg: Frame) -> None:
-        ts = msg.timestamp
-        self.record_frame(bus_name, int(ts * 1e9) if ts else time.time_ns(), msg.arbitration_id,
-                          msg.is_extended_id, msg.is_fd, msg.bitrate_switch, msg.data)
+        self.record_frame(bus_name, *frame_of(msg))
 
     def record_frame(self, bus_name: str, t: int, frame_id: int, is_extended: bool, is_fd: bool, brs: bool,
                      data: bytes) -> None:

@@ -68,6 +68,12 @@ def recv_frame(bus: can.BusABC, timeout: float | None) -> Frame | None:
     return own(timeout) if own is not None else recv_converted(bus, timeout)
 
 
+def stamp_ns(timestamp: float) -> int:
+    """A frame's receive time (s on the wall clock, python-can's `timestamp`) in ns; one the
+    transport left unstamped (0) counts as received now."""
+    return int(timestamp * 1e9) if timestamp else time.time_ns()
+
+
 def skipped_error(bus: can.BusABC, t_ns: int, class_bits: int, data: bytes) -> None:
     """Count an error frame a receive path skipped, on the bus object (`error_frames`: the udp
     backend has it; any other python-can bus gets it at its first), and keep it, received at
@@ -88,8 +94,7 @@ def recv_converted(bus: can.BusABC, timeout: float | None) -> Frame | None:
             return None
         if not msg.is_error_frame:
             return from_message(msg)
-        skipped_error(bus, int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns(),
-                      msg.arbitration_id & ~CAN_ERR_FLAG, msg.data)
+        skipped_error(bus, stamp_ns(msg.timestamp), msg.arbitration_id & ~CAN_ERR_FLAG, msg.data)
         if deadline is not None:
             timeout = max(0.0, deadline - time.monotonic())
 

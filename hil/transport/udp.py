@@ -243,11 +243,15 @@ class LoopbackUdpBus(BusABC):
                 d[b"timestamp"] = t_ns * 1e-9
             return d
 
+    @staticmethod
+    def _t_ns(d: dict) -> int:
+        """A datagram's receive time (ns): the kernel's, else the sender's python-can timestamp."""
+        return d[b"t_ns"] if d[b"t_ns"] is not None else int(d[b"timestamp"] * 1e9)
+
     def _skipped_error(self, d: dict) -> None:
         from hil.transport.bus import skipped_error
 
-        t_ns = d[b"t_ns"] if d[b"t_ns"] is not None else int(d[b"timestamp"] * 1e9)
-        skipped_error(self, t_ns, d[b"arbitration_id"], d[b"data"])
+        skipped_error(self, self._t_ns(d), d[b"arbitration_id"], d[b"data"])
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         d = self._next(timeout)
@@ -287,9 +291,8 @@ class LoopbackUdpBus(BusABC):
             if d is not None and d[b"is_error_frame"]:
                 self._skipped_error(d)
             elif d is not None:
-                t_ns = d[b"t_ns"] if d[b"t_ns"] is not None else int(d[b"timestamp"] * 1e9)
-                out.append((t_ns, d[b"arbitration_id"], d[b"is_extended_id"], d[b"is_fd"], d[b"bitrate_switch"],
-                            d[b"data"]))
+                out.append((self._t_ns(d), d[b"arbitration_id"], d[b"is_extended_id"], d[b"is_fd"],
+                            d[b"bitrate_switch"], d[b"data"]))
         return out
 
     def shutdown(self) -> None:
