@@ -107,7 +107,8 @@ class BusStats:
 
 def frame_of(msg: Frame) -> RawFrame:
     """A received Frame as `record_frame` takes it; one without a receive time is stamped now."""
-    return stamp_ns(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch, bytes(msg.data)
+    return (stamp_ns(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+            bytes(msg.data))
 
 
 class MCAPRecorder:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 
 # The recorder stays a normal process: as a realtime one that falls behind, it would run
@@ -49,8 +50,7 @@ def apply_rt(role: str) -> dict[str, str]:
             got["sched"] = f"SCHED_OTHER (SCHED_FIFO refused: {exc.strerror or exc}; needs root, "
             "CAP_SYS_NICE or an RLIMIT_RTPRIO)"
     got["affinity"] = ",".join(map(str, sorted(os.sched_getaffinity(0))))  # what the node may run on
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+    if _libc().mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
         got["mlock"] = "locked"
     else:
         got["mlock"] = f"not locked ({os.strerror(ctypes.get_errno())}; raise RLIMIT_MEMLOCK)"
@@ -61,11 +61,15 @@ def leave_rt() -> None:
     """Back to a normal process, memory unlocked: for a node's exit, after its last frame.
     The kernel frees a node's address space in its exit at its priority, tens of ms with
     locked memory here: at SCHED_FIFO that starves the nodes still running (seen: the
-    emulator's heartbeats and the recorder's NodeStatus 45-80 ms late at every run's end, and a
+    emulator's heartbeats and the recorder's NodeStatus 30-80 ms late at every run's end, and a
     drive's watchdog expiring on it)."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (PermissionError, OSError):
         pass
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    libc.munlockall()
+    _libc().munlockall()
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
