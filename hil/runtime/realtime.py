@@ -16,10 +16,13 @@ import os
 # flat out catching up and push the realtime class into the kernel's RT throttling (seen:
 # a 410 ms stall of the whole loop). Starved, it drops frames instead, and they are counted.
 PRIORITY = {"emulator": 80, "servo": 70, "controller": 60}
-# The emulator's work between samples (ground truth, torque collection, the plant step) has
-# until the next sample, the loop's chain (servos, controller) has until the same deadline
-# with far less slack: that work yields to the chain, and only the sample itself is urgent.
-EMULATOR_BETWEEN_SAMPLES = 55
+# The emulator's work between samples (ground truth, torque collection, the plant step) gates
+# the next sample, and so the whole next cycle: a step held up by the controller makes the
+# sample late, its torques late, its step late again, a cascade of late cycles. It runs above
+# the controller (an AccRef late runs one servo cycle stale, no more) and below the servos,
+# whose torques it waits for anyway; only the sample itself is urgent (benchmarks/README.md
+# has the figures against 55, below the controller).
+EMULATOR_BETWEEN_SAMPLES = 65
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
