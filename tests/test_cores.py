@@ -15,7 +15,7 @@ from hil.protocol.codec import NODE_CONTROLLER, NODE_RECORDER, NodeRole, NodeSta
 from hil.protocol.counters import STATUS_PERIOD_S
 from hil.runtime.contract import Take, Wait
 from hil.runtime.spec import BenchSpec
-from hil.servo.core import ServoCore, Stage
+from hil.servo.core import STOP_QUIET_PERIODS, ServoCore, Stage
 
 from tests.conftest import one_drive_bus
 
@@ -130,6 +130,35 @@ def test_servo_realtime_holds_after_stale_cycles_without_acc_ref():
         holding.append(js["Holding"])
     assert s.stale == sp.cfg.servo.stale_cycles + 2  # every cycle after the first lacked its AccRef
     assert holding[-1] == 1 and holding[0] == 0
+
+
+def test_servo_realtime_stop_holds_while_samples_come_and_ends_once_they_stop():
+    """A controlled stop in realtime holds on the DOB loop while samples come, for
+    `servo.stop_hold_s`; once none has come for STOP_QUIET_PERIODS periods (the plant's
+    cycles over) it ends at once, however long the hold had left. Lockstep holds it all."""
+    hold = spec().cfg.servo.stop_hold_s
+    for lockstep in (False, True):
+        sp = spec(lockstep=lockstep)
+        s, t = running_servo(sp)
+        feed(s, "drive", encoder(sp, 0), t + T)
+        s.begin_stop(t + T)
+        for k in range(2, 6):  # samples still coming: holding
+            feed(s, "drive", encoder(sp, 0), t + k * T)
+            s.on_frame("control", sp.control.acc_ref(0, 0.0, counter=k - 1))
+        assert not s.done and s.holding
+        t_last = t + 5 * T
+        if lockstep:
+            assert s.next_wakeup() == pytest.approx(t + T + hold)
+            continue
+        assert s.next_wakeup() == pytest.approx(t_last + STOP_QUIET_PERIODS * T)  # before the hold's end
+        assert t_last + STOP_QUIET_PERIODS * T < t + T + hold
+        s.poll(t_last + 1.5 * T)
+        assert not s.done  # one period without a sample is not yet quiet
+        s.poll(t_last + STOP_QUIET_PERIODS * T)
+        assert s.done
+        s.shutdown()
+        names = [n for n, _ in decoded(sp.drive, [f for f in s.take() if f[0] == "drive"])]
+        assert names[-2:] == ["Axis0_Set_Input_Torque", "Axis0_Set_Axis_State"]  # zero torque, IDLE
 
 
 def test_servo_says_how_to_wait_for_each_input_it_needs():

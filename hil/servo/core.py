@@ -14,8 +14,10 @@ in what a servo does on CAN:
 - send JointState(k) first (the controller's AccRef(k) is the loop's critical path), then
   the torque, and NodeStatus every 10 cycles;
 - a controlled stop (`begin_stop`, stop category 1): the axis holds where it is on its own
-  DOB loop for `servo.stop_hold_s`, whatever the controller says, then goes IDLE; without
-  encoder samples (the emulator or the drive gone) it goes IDLE at the end of the hold;
+  DOB loop for `servo.stop_hold_s`, whatever the controller says, then goes IDLE; in
+  realtime sooner, once no encoder sample has come for `STOP_QUIET_PERIODS` periods (the
+  plant's cycles over, the emulator or the drive gone): there is nothing to hold on, and an
+  armed axis fed nothing would trip its watchdog;
 - at any stop: zero torque and IDLE (`shutdown`, safe to call twice).
 
 A runner feeds `on_frame` and calls `poll(now)`; `next_wakeup()` says when `poll` must run
@@ -40,6 +42,8 @@ from hil.protocol.frame import Frame
 from hil.runtime.contract import Take, Wait, fresh
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
+
+STOP_QUIET_PERIODS = 2  # realtime: a controlled stop with no sample for this many periods ends
 
 
 class Reference(NamedTuple):
@@ -197,11 +201,19 @@ class ServoCore(Outbox):
             self.stop_at = now + self.stop_hold_s
             self.events.append(ControlledStop(self.node, self.k, self.stop_hold_s))
 
+    def _stop_end(self) -> float:
+        """When the controlled stop ends: at `stop_at`, or in realtime once no sample has come
+        for STOP_QUIET_PERIODS periods, whichever is first."""
+        if self.lockstep:  # samples come at the machine's pace there, not the period's
+            return self.stop_at
+        t_sample = self.enc[-1].timestamp if self.enc else self.t_enc_prev
+        return min(self.stop_at, t_sample + STOP_QUIET_PERIODS * self.p.T)
+
     def next_wakeup(self) -> float | None:
         if self.stage is Stage.DONE:
             return None
         if self.stop_at is not None:
-            return self.stop_at
+            return self._stop_end()
         if self.t_lost is not None:
             return self.t_lost + self.loss_timeout
         if self.stage is Stage.BRINGUP:
@@ -248,7 +260,7 @@ class ServoCore(Outbox):
 
     def _run(self, now: float) -> None:
         while self.stage is Stage.RUN:
-            if self.stop_at is not None and now >= self.stop_at:
+            if self.stop_at is not None and now >= self._stop_end():
                 self.stage = Stage.DONE
                 return
             if not self.enc:
