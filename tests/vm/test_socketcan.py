@@ -110,6 +110,20 @@ def run(argv, timeout=600, **kw):
     return {"argv": argv, "rc": rc, "stdout": so, "stderr": se, "s": round(time.monotonic() - t0, 2)}
 
 
+def quiet(path, quiet_s=2.0, limit_s=60.0):
+    """Wait until `path` has not grown for `quiet_s` (at most `limit_s`): a reader writing
+    it (candump) has drained what it was sent; under TCG it can trail a run by seconds."""
+    size, since, t_end = -1, time.monotonic(), time.monotonic() + limit_s
+    while time.monotonic() < t_end:
+        now, grown = time.monotonic(), path.stat().st_size
+        if grown != size:
+            size, since = grown, now
+        elif now - since >= quiet_s:
+            return round(now - t_end + limit_s, 1)
+        time.sleep(0.2)
+    return None
+
+
 def step(name):
     def deco(fn):
         t0 = time.monotonic()
@@ -231,7 +245,7 @@ def _():
     # can starve past the default 2 s heartbeat timeout (see SLOW_VM_OVERRIDES).
     r = run(UP + [str(cfg), "--lockstep", "--bus", "socketcan", "--duration", "0.3",
                   "--out", str(out / "run")], timeout=1500)
-    time.sleep(1.0)  # let candump drain its socket
+    drained_s = quiet(out / "candump.log")  # candump drains its socket before it is stopped
     cd.send_signal(signal.SIGINT)
     try:
         cd.wait(10)
@@ -246,7 +260,7 @@ def _():
     te.join(5.0)
     R["doctor"], R["nonroot"] = side["doctor"], side["nonroot"]
     return {"ifaces_before": before, "candump_started": started, "candump_rc": cd.returncode,
-            "error_frames": err,
+            "candump_drained_s": drained_s, "error_frames": err,
             "candump_stderr": cd.stderr.read(), "run": r, "links": links,
             "ip_link": run(["ip", "-d", "link", "show", "vcan0"])["stdout"]}
 
