@@ -231,9 +231,10 @@ def _rt_emulator(cycles, busy, ready, go, out, rt, record_to=None):
     """Sample k (3 encoder frames, each on its joint's drive bus) at t0 + k T, at SCHED_FIFO 80
     from the sleep before it until it is sent and at the bench's between-samples priority after
     (with --rt); the truth of k-1 at mid-period, on the sim channel; the torques of k, from
-    every drive bus, until T/4 before the next deadline; a stall's missed periods skipped, as the bench's emulator. With `record_to`
-    (a design with the recorder inside the emulator), it also takes every bus's frames in bulk
-    once the torques are in, as the recorder process would, and saves them there."""
+    every drive bus, until T/4 before the next deadline; a stall's missed periods skipped, as
+    the bench's emulator. With `record_to` (a design with the recorder inside the emulator), it
+    also takes every bus's frames in bulk once the torques are in, as the recorder process
+    would, and saves them there."""
     from hil.runtime.lifecycle import BusGroup, Clock
     from hil.runtime.realtime import EMULATOR_BETWEEN_SAMPLES, fifo_priority, set_fifo_priority
 

@@ -215,8 +215,8 @@ def up(
         say(f"hil: not real time: the emulator skipped {skipped} and slipped {slipped} of {res.expected_cycles} "
             "periods (this machine did not hold the period; `hil inspect` counts the misses; "
             + ("" if rt else "--rt gives the nodes realtime priority where permitted; ")
-            + "--lockstep and --engine inproc do not depend on its speed; a longer period_s has more room, as in "
-            "the scenario realtime-250hz)", err=True)
+            + "--lockstep and --engine inproc do not depend on its speed; a longer period_s has more room, "
+            "as in the scenario realtime-250hz)", err=True)
     if not res.path.exists():
         typer.echo(f"hil: no log was written: the recorder had not created {res.path}", err=True)
         raise typer.Exit(max(res.exit_code, 1))

@@ -417,7 +417,8 @@ BUS_LABELS = {"frames": "frames", "load_pct": "load (%)", "peak_load_pct": "peak
               "bitrate": "bitrate (bit/s)", "data_bitrate": "data bitrate (bit/s)",
               "kernel_dropped": "kernel drops", "unknown_id_frames": "unknown-ID frames",
               "unknown_ids": "unknown IDs", "unrecorded_at_stop": "unrecorded at stop", "error_frames": "error frames",
-              "error_classes": "error classes", "over_capacity": "over capacity", "stuffing_sample_frames": "stuffing sample (frames)"}
+              "error_classes": "error classes", "over_capacity": "over capacity",
+              "stuffing_sample_frames": "stuffing sample (frames)"}
 
 
 def _buses(buses: dict) -> str:
@@ -428,7 +429,8 @@ def _buses(buses: dict) -> str:
         if isinstance(s.get("malformed"), dict):
             row["malformed"] = sum(v for v in s["malformed"].values() if _is_num(v))
         if isinstance(s.get("error_classes"), dict):  # the classes the error frames reported, if any
-            row["error_classes"] = ", ".join(f"{k} {v}" for k, v in s["error_classes"].items() if _is_num(v) and v)
+            row["error_classes"] = ", ".join(f"{k} {v}" for k, v in s["error_classes"].items()
+                                             if _is_num(v) and v)
         rows[name] = row
     out = [_rows_table("buses", "bus", rows, BUS_LABELS,
                        "load: worst-case stuffing, as canbusload; exact: the frames' own stuff bits")]

@@ -112,14 +112,16 @@ def run(argv, timeout=600, **kw):
 
 def quiet(path, quiet_s=2.0, limit_s=60.0):
     """Wait until `path` has not grown for `quiet_s` (at most `limit_s`): a reader writing
-    it (candump) has drained what it was sent; under TCG it can trail a run by seconds."""
-    size, since, t_end = -1, time.monotonic(), time.monotonic() + limit_s
-    while time.monotonic() < t_end:
-        now, grown = time.monotonic(), path.stat().st_size
+    it (candump) has drained what it was sent; under TCG it can trail a run by seconds. The
+    seconds it took, or None at the limit."""
+    t0 = since = time.monotonic()
+    size = -1
+    while (now := time.monotonic()) - t0 < limit_s:
+        grown = path.stat().st_size
         if grown != size:
             size, since = grown, now
         elif now - since >= quiet_s:
-            return round(now - t_end + limit_s, 1)
+            return round(now - t0, 1)
         time.sleep(0.2)
     return None
 
