@@ -14,6 +14,7 @@ from hil.logfile.events import Schedule
 from hil.protocol.frame import Frame
 from hil.runtime.contract import Take, Wait, fresh
 from hil.runtime.lifecycle import STOP_POLL_S, BusGroup, Node, Status, StopFlag, drain
+from hil.runtime.realtime import apply_rt
 
 
 def _pair(channel: str) -> tuple[can.BusABC, can.BusABC]:
@@ -200,6 +201,29 @@ def test_a_realtime_node_leaves_realtime_before_it_exits():
     if policy_run != os.SCHED_FIFO or locked_run == 0:
         pytest.skip("SCHED_FIFO or mlockall refused here")
     assert (policy_after, locked_after) == (os.SCHED_OTHER, 0)
+
+
+def _private_dirty_kib() -> int:
+    with open("/proc/self/smaps_rollup") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("Private_Dirty:"))
+
+
+def test_locking_a_forked_nodes_memory_copies_none_of_what_it_shares_with_its_parent():
+    """--rt in a node forked from the supervisor: its memory is locked as the node touches it,
+    so the pages it shares with the supervisor and never writes stay shared (locking all of
+    them at once copied about 120 MB a node). Here the parent holds 64 MiB the child never touches."""
+    shared = bytearray(os.urandom(1 << 20)) * 64  # resident in the parent before the fork
+
+    def run():
+        before = _private_dirty_kib()
+        got = apply_rt("servo")
+        return [got["mlock"], _private_dirty_kib() - before]
+
+    mlock, copied_kib = _in_child(run)
+    assert len(shared) == 64 << 20
+    if not mlock.startswith("locked"):
+        pytest.skip(f"mlockall refused here: {mlock}")
+    assert copied_kib < 16 << 10, f"{copied_kib} KiB copied into the child by locking its memory"
 
 
 def test_a_frame_arrives_on_the_nodes_clock():

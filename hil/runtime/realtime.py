@@ -1,7 +1,7 @@
 """`--rt`: ask the kernel for realtime treatment where permitted, and say what was granted.
 
 SCHED_FIFO at a per-role priority (the emulator's clock highest) and locked memory (no page
-faults in the loop); the CPUs the node may run on are reported. Each request that is refused
+faults in the loop once a page is in); the CPUs the node may run on are reported. Each request that is refused
 is reported, never fatal: the bench still runs, and the log says what it ran with.
 """
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
 import functools
 import os
 
@@ -23,7 +24,12 @@ PRIORITY = {"emulator": 80, "servo": 70, "controller": 60}
 # whose torques it waits for anyway; only the sample itself is urgent (benchmarks/README.md
 # has the figures against 55, below the controller).
 EMULATOR_BETWEEN_SAMPLES = 65
-MCL_CURRENT, MCL_FUTURE = 1, 2
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+# A node is forked from the supervisor: locking all of its mappings at once would copy every
+# page it shares with the supervisor (about 120 MB a node here, and 0.35 s of start-up), most
+# of which the loop never touches. MCL_ONFAULT locks each page as it is first touched, so
+# the loop's working set, touched during bring-up, stays in (benchmarks/README.md has the figures).
+MLOCK_FLAGS = MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT
 
 
 def fifo_priority() -> int | None:
@@ -53,7 +59,10 @@ def apply_rt(role: str) -> dict[str, str]:
             got["sched"] = f"SCHED_OTHER (SCHED_FIFO refused: {exc.strerror or exc}; needs root, "
             "CAP_SYS_NICE or an RLIMIT_RTPRIO)"
     got["affinity"] = ",".join(map(str, sorted(os.sched_getaffinity(0))))  # what the node may run on
-    if _libc().mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+    libc = _libc()
+    if libc.mlockall(MLOCK_FLAGS) == 0:
+        got["mlock"] = "locked as touched"
+    elif ctypes.get_errno() == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:  # before Linux 4.4
         got["mlock"] = "locked"
     else:
         got["mlock"] = f"not locked ({os.strerror(ctypes.get_errno())}; raise RLIMIT_MEMLOCK)"
