@@ -1,8 +1,9 @@
 """`--rt`: ask the kernel for realtime treatment where permitted, and say what was granted.
 
 SCHED_FIFO at a per-role priority (the emulator's clock highest) and locked memory (no page
-faults in the loop once a page is in); the CPUs the node may run on are reported. Each request that is refused
-is reported, never fatal: the bench still runs, and the log says what it ran with.
+faults in the loop once a page is in); the CPUs the node may run on are reported. Each
+request that is refused is reported, never fatal: the bench still runs, and the log says
+what it ran with.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 # A node is forked from the supervisor: locking all of its mappings at once would copy every
 # page it shares with the supervisor (about 120 MB a node here, and 0.35 s of start-up), most
 # of which the loop never touches. MCL_ONFAULT locks each page as it is first touched, so
-# the loop's working set, touched during bring-up, stays in (benchmarks/README.md has the figures).
+# the loop's working set, touched during bring-up, stays in (benchmarks/README.md has the
+# figures).
 MLOCK_FLAGS = MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT
 
 
@@ -62,8 +64,8 @@ def apply_rt(role: str) -> dict[str, str]:
     libc = _libc()
     if libc.mlockall(MLOCK_FLAGS) == 0:
         got["mlock"] = "locked as touched"
-    elif ctypes.get_errno() == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:  # before Linux 4.4
-        got["mlock"] = "locked"
+    elif ctypes.get_errno() == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        got["mlock"] = "locked"  # a kernel before Linux 4.4, without MCL_ONFAULT: all of it at once
     else:
         got["mlock"] = f"not locked ({os.strerror(ctypes.get_errno())}; raise RLIMIT_MEMLOCK)"
     return got
