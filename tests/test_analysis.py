@@ -551,6 +551,28 @@ def test_frames_left_unrecorded_at_stop_are_reported(tmp_path, clean):
     assert any("7 frames were still queued" in w for w in r["warnings"])
 
 
+def test_a_realtime_gap_its_sender_declared_is_not_sent_and_not_lost(tmp_path):
+    """Realtime nodes skip frames by design (acting on the freshest input) and say so
+    (`not_sent` events; the emulator's `skipped` periods have no sim frames): those gaps are
+    `not_sent`; a gap nobody declared, in the same message, is still a loss."""
+    def gaps(frames):
+        frames[:] = [f for f in frames if not (
+            (f["name"] == "JointState_J0" and (100 <= f["k"] < 103 or f["k"] == 300))
+            or (f["name"] in ("SimTick", "SimTruth_G0") and 200 <= f["k"] < 204))]
+
+    path = tmp_path / "declared.mcap"
+    build(path, realtime=True, edit=gaps, events=(
+        ("not_sent", {"node": "servo0", "message": "JointState_J0", "ranges": [[100, 3]]}),
+        ("skipped", {"node": "emulator", "cycle": 200, "count": 4})))
+    f = inspect_log(path)["frames"]
+    pm = f["per_message"]
+    assert (pm["JointState_J0"]["lost"], pm["JointState_J0"]["not_sent"]) == (1, 3)
+    for sim in ("SimTick", "SimTruth_G0"):
+        assert (pm[sim]["lost"], pm[sim]["not_sent"]) == (0, 4)
+    assert (pm["JointState_J1"]["lost"], pm["JointState_J1"]["not_sent"]) == (0, 0)
+    assert (f["lost"], f["not_sent"]) == (1, 3 + 4 + 4)
+
+
 def test_a_loss_longer_than_the_counter_is_resolved_by_time_in_realtime(tmp_path):
     """300 AccRef_J1 frames lost in a row: more than the 8-bit counter spans. In a realtime log,
     whose cycles follow the wall clock, the frame times resolve it; the 8-bit gap alone would

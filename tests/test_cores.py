@@ -120,6 +120,46 @@ def test_servo_realtime_acts_on_the_freshest_sample_and_counts_the_skipped():
     assert [j["Counter"] for j in js] == [2] and s.late == 2 and s.k == 3
 
 
+def test_servo_realtime_declares_the_joint_states_of_superseded_samples_not_sent():
+    """Their counters' gaps are no loss: the servo says so, in one event a message at most every
+    few hundred cycles and at its end, so a log's gaps and its declarations can be matched."""
+    sp = spec(lockstep=False)
+    s, t = running_servo(sp)
+    for burst in ((0, 1, 2), (3,), (4, 5)):  # stalls: 2 samples superseded, then none, then 1
+        for i in burst:
+            enc = encoder(sp, 0, 0.001 * i)
+            enc.timestamp = t + i * T
+            s.on_frame("drive", enc)
+        s.poll(t + (burst[-1] + 1) * T)
+    assert [e for e in s.events if isinstance(e, ev.NotSent)] == []  # not due yet
+    s.shutdown()
+    assert [e.fields() for e in s.events if isinstance(e, ev.NotSent)] == [
+        {"message": "JointState_J0", "ranges": ((0, 2), (4, 1))}]
+
+
+def test_lockstep_nodes_declare_nothing_not_sent():
+    """In lockstep every cycle is sent; a gap there is a loss, and nothing says otherwise."""
+    sp = spec()
+    c = ControllerCore(sp)
+    c.poll(0.0)
+    for k in (0, 2):
+        for j in range(3):
+            feed(c, "control", joint_state(sp, j, k), 1e-3 * (k + 1))
+    c.begin_stop(4e-3)  # what it holds is given out at its end
+    assert c.k == 2 and not any(isinstance(e, ev.NotSent) for e in c.events)
+
+
+def test_not_sent_ranges_merge_and_are_given_out_every_few_hundred_cycles():
+    book = ev.NotSentBook()
+    book.add("AccRef_J0", 5, 2)
+    book.add("AccRef_J0", 7, 1)  # adjacent: one range
+    book.add("AccRef_J0", 10, 1)
+    assert book.due(ev.NotSentBook.DECLARE_EVERY - 1) == []
+    [e] = book.due(ev.NotSentBook.DECLARE_EVERY)
+    assert (e.message, e.ranges) == ("AccRef_J0", ((5, 3), (10, 1)))
+    assert book.take() == [] and book.due(ev.NotSentBook.DECLARE_EVERY + 1) == []
+
+
 def test_servo_realtime_holds_after_stale_cycles_without_acc_ref():
     sp = spec(lockstep=False)
     s, t = running_servo(sp)
@@ -289,6 +329,22 @@ def test_controller_realtime_never_answers_a_joint_state_twice():
     feed(c, "control", joint_state(sp, 2, 2), 3e-3)
     c.poll(3e-3 + 0.5 * T)
     assert acc_refs() == [("AccRef_J2", 2)] and c.stale == 3
+
+
+def test_controller_realtime_declares_what_it_skips_for_newer_cycles_not_sent():
+    """A cycle it never ran (the servos' next one came first) has no monitoring frame, and a
+    JointState a newer one overtook gets no AccRef: both declared (`NotSent`) at its end."""
+    sp = spec(lockstep=False)
+    c = ControllerCore(sp)
+    c.poll(0.0)
+    for k, at in ((0, 1e-3), (3, 4e-3)):  # cycles 1 and 2 never reach it in time
+        for j in range(3):
+            feed(c, "control", joint_state(sp, j, k), at)
+    c.take()
+    assert c.k == 3 and not any(isinstance(e, ev.NotSent) for e in c.events)
+    c.begin_stop(5e-3)
+    got = {e.message: e.ranges for e in c.events if isinstance(e, ev.NotSent)}
+    assert got == {"MonitorJoint_G0": ((1, 2),), **{f"AccRef_J{j}": ((1, 2),) for j in range(3)}}
 
 
 def test_controller_waits_on_every_control_bus_and_takes_a_late_backlog_in_realtime():

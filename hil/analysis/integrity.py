@@ -7,7 +7,8 @@ import numpy as np
 
 from hil.analysis.decode import _field
 from hil.analysis.pairing import _increasing, unwrap
-from hil.logfile import Frames
+from hil.logfile import SIM_BUS, Frames
+from hil.logfile.events import not_sent_cycles
 from hil.protocol.codec import crc8_j1850, data_id_bytes
 
 
@@ -76,13 +77,29 @@ def sequence_check(s: np.ndarray) -> dict[str, int]:
 
 
 
+def declared_gaps(seq: np.ndarray, ranges: list[tuple[int, int]]) -> int:
+    """How many of the sequence numbers missing between the first and the highest of `seq`
+    fall in the declared (cycle, count) `ranges`."""
+    if not ranges or len(seq) < 2:
+        return 0
+    lo, hi = int(seq.min()), int(seq.max())
+    declared = np.unique(np.concatenate([np.arange(max(c, lo), min(c + n, hi + 1)) for c, n in ranges]))
+    return len(np.setdiff1d(declared, seq))
+
+
 def integrity(view) -> tuple[dict[str, dict], dict[str, int]]:
     """Per control message and in total: lost, duplicated, out-of-order and corrupt frames (E2E),
     and per message the malformed ones (a length it never has: neither decoded nor CRC-checked).
     A frame that fails its CRC arrived: it is corrupt, not lost, though its counter (untrusted)
-    leaves a gap among the good ones. NodeStatus counts heartbeats, not cycles: not checked."""
+    leaves a gap among the good ones. NodeStatus counts heartbeats, not cycles: not checked.
+
+    Realtime: a gap its sender declared, a frame it chose not to send for a fresher input
+    (`NotSent`, and the emulator's skipped periods on the sim channel), is `not_sent`, not
+    lost. The declared cycles are the senders' own, which the counters unwrapped from the
+    first frame match when the recorder heard each message from its first cycle (a bench run)."""
     per_msg: dict[str, dict] = {}
-    totals = {"lost": 0, "duplicated": 0, "out_of_order": 0, "corrupt": 0}
+    totals = {"lost": 0, "not_sent": 0, "duplicated": 0, "out_of_order": 0, "corrupt": 0}
+    declared, skipped = not_sent_cycles(view.log.events)
     for bus, m in ((bus, m) for bus in view.e2e_buses for m in view.dbs[bus].messages):
         fr = view.frames(bus, m.frame_id)
         if fr is None:
@@ -93,8 +110,9 @@ def integrity(view) -> tuple[dict[str, dict], dict[str, int]]:
         seq = d[1].cycle if d is not None and has_counter else np.array([], np.int64)
         c = sequence_check(seq) if not m.name.startswith("NodeStatus") else \
             {"lost": 0, "duplicated": 0, "out_of_order": 0}
+        c["not_sent"] = declared_gaps(seq, declared.get(m.name, []) + (skipped if bus == SIM_BUS else []))
         c["corrupt"] = int(np.sum(~ok))
-        c["lost"] = max(0, c["lost"] - c["corrupt"])
+        c["lost"] = max(0, c["lost"] - c["not_sent"] - c["corrupt"])
         c["frames"] = int(len(fr.t))
         c["malformed"] = view.odd_frames.get(bus, {}).get("malformed", {}).get(m.name, 0)
         per_msg[m.name] = c

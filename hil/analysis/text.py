@@ -61,7 +61,8 @@ def render_text(r: dict, width: int | None = None) -> str:
         if "rta" in s:
             con.print(verdict_line(name, s["rta"]))
     f = r["frames"]
-    con.print(f"frames: lost {f['lost']}  duplicated {f['duplicated']}  out of order {f['out_of_order']}  "
+    con.print(f"frames: lost {f['lost']}  not sent {f.get('not_sent', 0)}  duplicated {f['duplicated']}  "
+              f"out of order {f['out_of_order']}  "
               f"corrupt {f['corrupt']}  malformed {f.get('malformed', 0)}  "
               f"unknown id {f.get('unknown_id', 0)}  error frames {f.get('error_frames', 0)}")
     if r["deviation"]["joint"]:  # a task-space run has no joint command to deviate from

@@ -12,6 +12,9 @@ joint (TorqueRef under a torque law) on that joint's control bus, the monitoring
   own cycle even when real drives' cycles are offset; a joint not heard from yet gets none,
   and a late joint none again for a JointState already answered (its servo, a cycle on,
   would discard it).
+- Realtime, what it does not send is declared (`NotSent`): the cycles it skipped for a newer
+  one (no monitoring frame), and each joint's JointStates a newer one overtook (no AccRef),
+  so that `hil inspect` counts no loss for them.
 
 A runner feeds `on_frame`, calls `poll(now)` after each frame and at `next_wakeup()`, and
 sends what `take()` gives.
@@ -24,8 +27,8 @@ import numpy as np
 from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.errors import DecodeError, NodeFault
 from hil.kinematics import Kinematics
-from hil.logfile.events import Event, Resynced, Singularity, SingularityCleared
-from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState
+from hil.logfile.events import Event, NotSentBook, Resynced, Singularity, SingularityCleared
+from hil.protocol.codec import GROUPED, NODE_CONTROLLER, NodeRole, NodeState
 from hil.protocol.counters import STATUS_PERIOD_S, ahead, behind, counter, status_due
 from hil.protocol.frame import Frame
 from hil.runtime.contract import Take, Wait, fresh
@@ -57,6 +60,11 @@ class ControllerCore(Outbox):
         self.counter = [-1] * self.n  # 8-bit counter of the freshest JointState
         self.kj = [-1] * self.n  # its full cycle, unwrapped
         self.answered = [-1] * self.n  # the cycle of the JointState each joint's last AccRef answered
+        self.acc_ref_names = [f"AccRef_J{j}" for j in range(self.n)]
+        self.torque_ref_names = [f"TorqueRef_J{j}" for j in range(self.n)]
+        groups = -(-self.n // GROUPED["MonitorJoint"])
+        self.monitor_joint_names = [f"MonitorJoint_G{g}" for g in range(groups)]
+        self.not_sent = NotSentBook()  # realtime: what it skipped for newer cycles
         self.k = -1  # the last cycle computed
         self.started = False  # a JointState has arrived: the run is on
         self.stopped = False  # a stop signal: the run ends at once (each servo holds on its own)
@@ -81,6 +89,7 @@ class ControllerCore(Outbox):
 
     def begin_stop(self, now: float) -> None:
         self.stopped = True
+        self.events += self.not_sent.take()
 
     def wait(self, now: float) -> Wait:
         """How the runner waits before the next poll: for the next JointState on any control
@@ -163,20 +172,29 @@ class ControllerCore(Outbox):
 
     def _step(self, k: int, now: float) -> None:
         cc = self.cc
+        skipped = k - self.k - 1 if not self.lockstep and self.k >= 0 else 0  # realtime: newer cycles first
         self.k, self.t_wait = k, now
         # the command of the plant's cycle k: realtime skips never shift the trajectory
         self.s, out = self.law.step(ControllerState(k, self.s.singular_events),
                                     ControllerInputs(self.q.copy(), self.qd.copy()))
         c = counter(k)
-        ref, make = (out.acc_ref, cc.acc_ref) if out.tau_ref is None else (out.tau_ref, cc.torque_ref)
+        ref, make, names = (out.acc_ref, cc.acc_ref, self.acc_ref_names) if out.tau_ref is None else \
+            (out.tau_ref, cc.torque_ref, self.torque_ref_names)
         for j, kj in enumerate(self.kj):
             if kj > self.answered[j]:
+                if not self.lockstep and 0 <= self.answered[j] < kj - 1:  # overtaken: never answered
+                    self.not_sent.add(names[j], self.answered[j] + 1, kj - self.answered[j] - 1)
                 self.answered[j] = kj
                 self.emit(self.bus_of[j], make(j, float(ref[j]), self.counter[j]))
         if out.q_cmd is not None:
             for m in cc.grouped("MonitorJoint", c, QCmd=out.q_cmd, QdCmd=out.qd_cmd):
                 self.emit("control", m)
+            if skipped > 0:
+                for name in self.monitor_joint_names:
+                    self.not_sent.add(name, k - skipped, skipped)
         if out.x_cmd is not None:
+            if skipped > 0:
+                self.not_sent.add("MonitorTask", k - skipped, skipped)
             x, xd = out.x_cmd, out.xd_cmd
             self.emit("control", cc.encode("MonitorTask", {
                 "XCmd": x[0], "YCmd": x[1], "ZCmd": x[2], "XdCmd": xd[0], "YdCmd": xd[1],
@@ -186,6 +204,7 @@ class ControllerCore(Outbox):
             self.events.append((Singularity if out.singular else SingularityCleared)(k, round(out.damping, 5)))
         if status_due(k):
             self._heartbeat(k)
+        self.events += self.not_sent.take() if self.done else self.not_sent.due(k)
 
     def status(self) -> dict:
         return {"state": "done" if self.done else ("run" if self.started else "waiting"),

@@ -121,6 +121,49 @@ class Skipped(Event):
 
 
 @dataclass(frozen=True, slots=True)
+class NotSent(Event):
+    """Realtime: frames of `message` that their node chose not to send, acting on fresher
+    inputs (a servo's superseded samples, the controller's answers to JointStates a newer one
+    overtook, its skipped cycles), as (first cycle, count) ranges of its counter: gaps that no
+    bus lost. `hil inspect` counts them as `not_sent`, not `lost`."""
+    name: ClassVar[str] = "not_sent"
+    message: str
+    ranges: tuple[tuple[int, int], ...]
+
+
+class NotSentBook:
+    """A node's `NotSent` ranges, gathered and given out (`due`) as one event a message at
+    most every DECLARE_EVERY cycles, and at its end (`take`): a stalled node skips many
+    frames, and an event for each would load the status stream just when the machine is
+    already behind."""
+
+    DECLARE_EVERY = 250  # cycles
+
+    def __init__(self) -> None:
+        self.ranges: dict[str, list[list[int]]] = {}
+        self.next_at = self.DECLARE_EVERY
+
+    def add(self, message: str, cycle: int, count: int) -> None:
+        r = self.ranges.setdefault(message, [])
+        if r and r[-1][0] + r[-1][1] == cycle:
+            r[-1][1] += count
+        else:
+            r.append([cycle, count])
+
+    def due(self, k: int) -> list[NotSent]:
+        """The events to report at cycle `k`: none before the next declaration is due."""
+        if k < self.next_at:
+            return []
+        self.next_at = k + self.DECLARE_EVERY
+        return self.take()
+
+    def take(self) -> list[NotSent]:
+        out = [NotSent(m, tuple((c, n) for c, n in r)) for m, r in self.ranges.items()]
+        self.ranges = {}
+        return out
+
+
+@dataclass(frozen=True, slots=True)
 class Slipped(Event):
     """Realtime: slower than real time; the schedule moved by `shift_s`, `count` periods not run."""
     name: ClassVar[str] = "slipped"
@@ -171,3 +214,18 @@ def periods_not_run(records: list[dict]) -> tuple[int, int]:
         if e.get("node") == "emulator" and e.get("event") in count:
             count[e["event"]] += int(e.get("count", 0))
     return count[Skipped.name], count[Slipped.name]
+
+
+def not_sent_cycles(records: list[dict]) -> tuple[dict[str, list[tuple[int, int]]], list[tuple[int, int]]]:
+    """The counter gaps of a realtime run that are no loss, from its `/hil/events` records:
+    per message, the (cycle, count) ranges its node declared not sent (`NotSent`), and the
+    realtime emulator's skipped periods (`Skipped`), whose cycles have no frame on the sim
+    channel. Empty in lockstep, where a gap is always a loss."""
+    by_message: dict[str, list[tuple[int, int]]] = {}
+    skipped: list[tuple[int, int]] = []
+    for e in records:
+        if e.get("event") == NotSent.name:
+            by_message.setdefault(e["message"], []).extend((int(c), int(n)) for c, n in e["ranges"])
+        elif e.get("event") == Skipped.name and e.get("node") == "emulator":
+            skipped.append((int(e["cycle"]), int(e["count"])))
+    return by_message, skipped

@@ -296,6 +296,7 @@ class Node:
                     break
                 core.begin_stop(clock.now())
                 if core.done:
+                    self.flush(core, buses)  # what the stop itself made (its events) is still reported
                     break
             now = clock.now()
             w = core.wait(now)

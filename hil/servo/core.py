@@ -9,8 +9,8 @@ in what a servo does on CAN:
   torque law (`control.law` pd_gravity, computed_torque) TorqueRef(k-1), passed through
   (`firmware_sim.servo`). Lockstep: step only once that very reference is in (matched by
   counter). Realtime: act on the freshest encoder sample (older queued ones advance the
-  DOB and the cycle count, `servo_skip`), with whatever reference of k-1 is there, and
-  count a stale input when it is missing;
+  DOB and the cycle count, `servo_skip`, and get no JointState: declared, `NotSent`), with
+  whatever reference of k-1 is there, and count a stale input when it is missing;
 - send JointState(k) first (the controller's AccRef(k) is the loop's critical path), then
   the torque, and NodeStatus every 10 cycles;
 - a controlled stop (`begin_stop`, stop category 1): the axis holds where it is on its own
@@ -34,7 +34,7 @@ from firmware_sim.servo import (ServoInputs, ServoParams, ServoState, joint_from
                                 servo_skip, servo_step)
 from hil.config import TORQUE_LAWS
 from hil.errors import DecodeError, NodeFault
-from hil.logfile.events import AxisRunning, ControlledStop, Event, TorqueDisabled
+from hil.logfile.events import AxisRunning, ControlledStop, Event, NotSentBook, TorqueDisabled
 from hil.protocol.cansimple import command_frame
 from hil.protocol.codec import NODE_CONTROLLER, NodeRole, NodeState, servo_node
 from hil.protocol.counters import behind, counter, status_due
@@ -84,6 +84,8 @@ class ServoCore(Outbox):
         self.ref_signal = "TauRef" if self.p.torque_mode else "AccRef"
         self.id_ref = cc.message(f"{self.ref_message}_J{joint}").frame_id
         self.id_ctl = cc.message(f"NodeStatus_{NODE_CONTROLLER}").frame_id
+        self.js_message = f"JointState_J{joint}"
+        self.not_sent = NotSentBook()  # realtime: the JointStates of superseded samples
         # what the kernel (or the in-process engine) delivers to this node
         self.drive_bus, self.control_bus = spec.drive_bus(joint), spec.control_bus(joint)  # its buses
         self._on_drive, self._on_control = (self.drive_bus,), (self.control_bus,)
@@ -292,9 +294,12 @@ class ServoCore(Outbox):
 
     def _freshest(self) -> Frame:
         """Realtime: only the newest sample is acted on. Older ones (a stall held us up) still
-        advance the DOB and the cycle count, so counters stay aligned with samples."""
+        advance the DOB and the cycle count, so counters stay aligned with samples; their
+        JointStates are never sent (`NotSent`)."""
         *old, enc = self.enc
         self.enc = []
+        if old:  # their cycles get no JointState: declared, so the log shows no loss
+            self.not_sent.add(self.js_message, self.k, len(old))
         for m in old:
             try:
                 _, sig = self.dc.decode(m.arbitration_id, m.data)
@@ -340,6 +345,7 @@ class ServoCore(Outbox):
         self.t_enc_prev = enc.timestamp
         self.t_lost = None
         self.k = k + 1
+        self.events += self.not_sent.due(self.k)
         if self.k >= self.n:
             self.stage = Stage.DONE
 
@@ -359,6 +365,7 @@ class ServoCore(Outbox):
     def shutdown(self) -> None:
         """Torque off and the axis idle (IDLE is always safe; no torque frame to an axis never
         armed). Safe to call twice: the commands go out once."""
+        self.events += self.not_sent.take()
         if self._shut:
             return
         self._shut = True
