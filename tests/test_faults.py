@@ -179,3 +179,31 @@ def test_a_killed_supervisor_leaves_no_node_running_and_a_finalized_log(tmp_path
     (path,) = tmp_path.glob("*.mcap")
     with open(path, "rb") as fh:
         assert make_reader(fh).get_summary() is not None  # finalized
+
+
+def test_a_servo_held_up_in_realtime_leaves_gaps_counted_not_sent_and_none_lost(tmp_path):
+    """A servo stopped for 40 ms (SIGSTOP, as a stall of its machine) in a realtime run: its
+    samples queue up, it acts on the newest and sends no JointState for the others, and the
+    controller sends its joint no AccRef for them. Both say so (`not_sent` events), so the log
+    counts those gaps as not sent; nothing was lost on the bus, and `frames.lost` is 0."""
+    b = Bench(hil_argv("up", "paper-fig15", "--bus", "udp", "--duration", "3", "--out", str(tmp_path)))
+    pid = None
+    try:
+        b.wait_for("hil: running: cycle")  # the cycles are on
+        pid = _node_pid(b.p.pid, "servo", 1)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.04)
+        os.kill(pid, signal.SIGCONT)
+        r = b.wait(120)
+    finally:
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGCONT)  # never leave it stopped, even on failure
+            except ProcessLookupError:
+                pass
+        b.kill()
+    assert r.returncode == 0, r.stderr
+    rep = inspect(Path(r.stdout.strip().splitlines()[-1]))
+    pm = rep["frames"]["per_message"]
+    assert pm["JointState_J1"]["not_sent"] >= 20 and pm["AccRef_J1"]["not_sent"] >= 20, pm
+    assert rep["frames"]["lost"] == 0, {m: v["lost"] for m, v in pm.items() if v.get("lost")}
