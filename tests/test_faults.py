@@ -1,5 +1,6 @@
 """kill -9 of each role in a realtime run: the bench exits non-zero at once naming the role,
-every axis ends safe in bounded time, and the log (read by `hil inspect`) says how."""
+every axis ends safe in bounded time, and the log (read by `hil inspect`) says how. And a
+servo only held up (SIGSTOP): the run goes on, and its log counts no frame lost."""
 
 from __future__ import annotations
 
