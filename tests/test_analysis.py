@@ -563,7 +563,8 @@ def test_a_realtime_gap_its_sender_declared_is_not_sent_and_not_lost(tmp_path):
     path = tmp_path / "declared.mcap"
     build(path, realtime=True, edit=gaps, events=(
         ("not_sent", {"node": "servo0", "message": "JointState_J0", "ranges": [[100, 3]]}),
-        ("skipped", {"node": "emulator", "cycle": 200, "count": 4})))
+        ("skipped", {"node": "emulator", "cycle": 200, "count": 4}),
+        ("not_sent", {"node": "servo1", "message": "JointState_J1"})))  # no ranges: declares nothing
     f = inspect_log(path)["frames"]
     pm = f["per_message"]
     assert (pm["JointState_J0"]["lost"], pm["JointState_J0"]["not_sent"]) == (1, 3)

@@ -220,12 +220,17 @@ def not_sent_cycles(records: list[dict]) -> tuple[dict[str, list[tuple[int, int]
     """The counter gaps of a realtime run that are no loss, from its `/hil/events` records:
     per message, the (cycle, count) ranges its node declared not sent (`NotSent`), and the
     realtime emulator's skipped periods (`Skipped`), whose cycles have no frame on the sim
-    channel. Empty in lockstep, where a gap is always a loss."""
+    channel. Empty in lockstep, where a gap is always a loss. A record without the fields
+    declares nothing: its gaps stay losses."""
     by_message: dict[str, list[tuple[int, int]]] = {}
     skipped: list[tuple[int, int]] = []
     for e in records:
-        if e.get("event") == NotSent.name:
-            by_message.setdefault(e["message"], []).extend((int(c), int(n)) for c, n in e["ranges"])
-        elif e.get("event") == Skipped.name and e.get("node") == "emulator":
-            skipped.append((int(e["cycle"]), int(e["count"])))
+        try:
+            if e.get("event") == NotSent.name:
+                ranges = [(int(c), int(n)) for c, n in e["ranges"]]
+                by_message.setdefault(str(e["message"]), []).extend(ranges)
+            elif e.get("event") == Skipped.name and e.get("node") == "emulator":
+                skipped.append((int(e["cycle"]), int(e["count"])))
+        except (KeyError, TypeError, ValueError):
+            continue
     return by_message, skipped
