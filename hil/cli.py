@@ -634,7 +634,8 @@ def sweep(
 
 @app.command()
 def doctor() -> None:
-    """Check this machine for the bench: SocketCAN, vcan, permissions, interfaces, realtime."""
+    """Check this machine for the bench: SocketCAN, vcan, permissions, interfaces, realtime
+    scheduling and locked memory."""
     from hil.tools.doctor import diagnose, exit_code
 
     checks = diagnose()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import socket
 import subprocess
 import sys
@@ -48,6 +49,28 @@ def test_hil_doctor_command_exits_0_and_says_udp():
     assert "auto picks udp" in r.stdout
     assert "Traceback" not in r.stdout + r.stderr
     assert all(ln.startswith(("[ok  ]", "[warn]", "[fail]", "       -> ")) for ln in r.stdout.splitlines()), r.stdout
+
+
+def _memlock_line(argv: list[str]) -> tuple[str, str]:
+    r = subprocess.run([*argv, sys.executable, "-m", "hil.cli", "doctor"], capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return next(ln for ln in r.stdout.splitlines() if "locked memory:" in ln), r.stdout
+
+
+@pytest.mark.skipif(not doctor._has_cap(doctor.effective_caps(Path("/proc")), doctor.CAP_IPC_LOCK)
+                    or not (shutil.which("setpriv") and shutil.which("prlimit")),
+                    reason="needs CAP_IPC_LOCK (root), setpriv and prlimit (util-linux)")
+def test_doctor_tries_the_memory_lock_of_rt_and_says_what_the_kernel_refused():
+    """`hil doctor` locks a test process's memory as `--rt` does. As root it is granted; without
+    CAP_IPC_LOCK and under a 64 KiB RLIMIT_MEMLOCK the kernel refuses it, and doctor names the
+    limit and the fix."""
+    ok, _ = _memlock_line([])
+    assert ok.startswith("[ok  ]") and ", CAP_IPC_LOCK" in ok, ok
+    line, out = _memlock_line(["prlimit", "--memlock=65536:65536", "setpriv", "--inh-caps=-ipc_lock",
+                               "--bounding-set=-ipc_lock"])
+    assert line.startswith("[warn]") and "RLIMIT_MEMLOCK 65536/65536" in line and "no CAP_IPC_LOCK" in line, line
+    assert "Cannot allocate memory" in line and "ulimit -l unlimited" in out, out
 
 
 def test_exit_code_is_nonzero_only_for_a_blocker():

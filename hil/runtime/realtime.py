@@ -61,14 +61,18 @@ def apply_rt(role: str) -> dict[str, str]:
             got["sched"] = f"SCHED_OTHER (SCHED_FIFO refused: {exc.strerror or exc}; needs root, "
             "CAP_SYS_NICE or an RLIMIT_RTPRIO)"
     got["affinity"] = ",".join(map(str, sorted(os.sched_getaffinity(0))))  # what the node may run on
+    got["mlock"] = lock_memory()
+    return got
+
+
+def lock_memory() -> str:
+    """Lock this process's memory as `--rt` does (`MLOCK_FLAGS`); what was granted, in words."""
     libc = _libc()
     if libc.mlockall(MLOCK_FLAGS) == 0:
-        got["mlock"] = "locked as touched"
-    elif ctypes.get_errno() == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-        got["mlock"] = "locked"  # a kernel before Linux 4.4, without MCL_ONFAULT: all of it at once
-    else:
-        got["mlock"] = f"not locked ({os.strerror(ctypes.get_errno())}; raise RLIMIT_MEMLOCK)"
-    return got
+        return "locked as touched"
+    if ctypes.get_errno() == errno.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        return "locked"  # a kernel before Linux 4.4, without MCL_ONFAULT: all of it at once
+    return f"not locked ({os.strerror(ctypes.get_errno())}; raise RLIMIT_MEMLOCK)"
 
 
 def leave_rt() -> None:

@@ -25,7 +25,7 @@ from hil.transport import bus as busmod
 
 CAN_ARPHRD = 280  # ARPHRD_CAN in /sys/class/net/<if>/type
 CAN_MTU, CANFD_MTU = 16, 72
-CAP_NET_ADMIN, CAP_SYS_MODULE, CAP_SYS_NICE = 12, 16, 23
+CAP_NET_ADMIN, CAP_IPC_LOCK, CAP_SYS_MODULE, CAP_SYS_NICE = 12, 14, 16, 23
 IFF_UP = 0x1
 UDP_PROBE_GROUP = "239.74.163.99"
 PROCS_BESIDES_SERVOS = 3  # recorder, emulator, controller (the supervisor mostly sleeps)
@@ -247,14 +247,17 @@ def _try_fifo() -> str:
     return result[0]
 
 
+def _limit(v: int) -> str:
+    return "unlimited" if v == resource.RLIM_INFINITY else str(v)
+
+
 def check_realtime(caps: int | None) -> Check:
     name = "realtime scheduling"
     if not hasattr(os, "SCHED_FIFO"):
         return Check(name, "warn", "this platform has no SCHED_FIFO", "realtime runs will have more jitter")
     prio_max = os.sched_get_priority_max(os.SCHED_FIFO)
     soft, hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
-    fmt = lambda v: "unlimited" if v == resource.RLIM_INFINITY else str(v)  # noqa: E731
-    facts = (f"SCHED_FIFO priorities up to {prio_max}; RLIMIT_RTPRIO {fmt(soft)}/{fmt(hard)}; "
+    facts = (f"SCHED_FIFO priorities up to {prio_max}; RLIMIT_RTPRIO {_limit(soft)}/{_limit(hard)}; "
              f"{'root' if os.geteuid() == 0 else f'uid {os.geteuid()}'}"
              f"{', CAP_SYS_NICE' if _has_cap(caps, CAP_SYS_NICE) else ', no CAP_SYS_NICE'}")
     err = _try_fifo()
@@ -265,6 +268,44 @@ def check_realtime(caps: int | None) -> Check:
                  "`hil up --rt` runs without it",
                  "only realtime-mode jitter suffers; to allow it, run as root with CAP_SYS_NICE, or add "
                  "`@realtime - rtprio 99` to /etc/security/limits.conf and your user to that group")
+
+
+def _try_mlock() -> str:
+    """`--rt`'s memory lock (`hil.runtime.realtime.lock_memory`) in a forked child, since it
+    locks the whole process: what the kernel granted, in its words."""
+    from hil.runtime.realtime import lock_memory
+
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into the caller
+        code = 0
+        try:
+            os.write(w, lock_memory().encode())
+        except BaseException:  # noqa: BLE001 - whatever it was, the child must end here
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        got = f.read().decode()
+    os.waitpid(pid, 0)
+    return got or "not tried (the test process ended first)"
+
+
+def check_memlock(caps: int | None) -> Check:
+    name = "locked memory"
+    soft, hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    facts = (f"RLIMIT_MEMLOCK {_limit(soft)}/{_limit(hard)} bytes"
+             f"{', CAP_IPC_LOCK' if _has_cap(caps, CAP_IPC_LOCK) else ', no CAP_IPC_LOCK'}")
+    got = _try_mlock()
+    if got.startswith("locked"):
+        return Check(name, "ok", f"allowed ({facts}): a test process locked its memory ({got}), so "
+                     "`hil up --rt` keeps its nodes' pages in")
+    return Check(name, "warn", f"not allowed ({facts}): a test process's mlockall failed: {got}, so "
+                 "`hil up --rt` runs with its nodes' memory unlocked",
+                 "only realtime-mode jitter suffers (page faults in the loop); to allow it, run as root "
+                 "(CAP_IPC_LOCK), or raise the limit: `ulimit -l unlimited`, or `@realtime - memlock "
+                 "unlimited` in /etc/security/limits.conf")
 
 
 def _free_udp_port() -> int:
@@ -344,7 +385,7 @@ def diagnose(sys_root: Path | str = "/sys", proc_root: Path | str = "/proc",
     perm, can_create = check_permission(caps)
     ifaces = can_interfaces(sys_root)
     checks = [af, vcan, perm, check_interfaces(ifaces, af_can, can_create), check_cpus(),
-              check_realtime(caps)]
+              check_realtime(caps), check_memlock(caps)]
 
     by_name = {i.name: i for i in ifaces}
     missing = [(chan, fd) for _, chan, fd in _default_buses()
