@@ -551,6 +551,23 @@ def test_frames_left_unrecorded_at_stop_are_reported(tmp_path, clean):
     assert any("7 frames were still queued" in w for w in r["warnings"])
 
 
+def test_frames_held_up_longer_than_the_counter_spans_are_late_not_lost(tmp_path):
+    """A bus blocked for 300 ms (a babbling node, on the wire model or a real CAN bus): every
+    JointState_J1 from cycle 200 on waits in its sender's queue, then the backlog drains at 10
+    frames a millisecond until it has caught up. Nothing was lost, though the 8-bit counter
+    cannot tell a 300 ms wait from 256 lost frames: the draining backlog after it does."""
+    def held_up(frames):
+        t_free = frames[0]["t"] + 500 * 1_000_000  # the bus is free again at cycle 500
+        for f in frames:
+            if f["name"] == "JointState_J1" and f["k"] >= 200:
+                f["t"] = max(f["t"], t_free + (f["k"] - 200) * 100_000)
+
+    path = tmp_path / "held_up.mcap"
+    build(path, realtime=True, edit=held_up)
+    js = inspect_log(path)["frames"]["per_message"]["JointState_J1"]
+    assert (js["lost"], js["out_of_order"], js["duplicated"], js["frames"]) == (0, 0, 0, N)
+
+
 def test_a_realtime_gap_its_sender_declared_is_not_sent_and_not_lost(tmp_path):
     """Realtime nodes skip frames by design (acting on the freshest input) and say so
     (`not_sent` events; the emulator's `skipped` periods have no sim frames): those gaps are

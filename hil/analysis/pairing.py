@@ -52,12 +52,18 @@ def _is_range(u: np.ndarray) -> bool:
     return len(u) > 0 and int(u[-1]) - int(u[0]) == len(u) - 1
 
 
+DELAY_BURST = 8  # frames after a long gap that tell a delay (a backlog draining) from a loss
+
+
 def unwrap(counter: np.ndarray, t: np.ndarray | None = None, cycle_ns: int | None = None) -> np.ndarray:
     """Cycle index from an 8-bit counter (steps of 1..128 forward).
 
     With the frames' times and their nominal spacing (realtime logs, whose cycles follow the
     wall clock), a gap of more than 128 lost frames is resolved too: each step gets the
-    multiple of 256 that brings it closest to the elapsed time over the spacing."""
+    multiple of 256 that brings it closest to the elapsed time over the spacing; unless the
+    frames after it come as a backlog (over the next DELAY_BURST frames, the median time a
+    cycle advanced is under half the spacing): then they were held up on the way, queued
+    behind a busy bus, and none was lost."""
     out = np.empty(len(counter), np.int64)
     if len(out) == 0:
         return out
@@ -70,7 +76,13 @@ def unwrap(counter: np.ndarray, t: np.ndarray | None = None, cycle_ns: int | Non
     d &= 255
     d -= 127
     if t is not None and cycle_ns:
-        d += 256 * np.maximum(np.rint((np.diff(t) / cycle_ns - d) / 256), 0).astype(np.int64)
+        dt = np.diff(t)
+        wraps = np.maximum(np.rint((dt / cycle_ns - d) / 256), 0).astype(np.int64)
+        for i in np.flatnonzero(wraps):  # rare: the long gaps
+            steps, times = d[i + 1:i + 1 + DELAY_BURST], dt[i + 1:i + 1 + DELAY_BURST]
+            if len(times) == DELAY_BURST and np.median(times / np.maximum(steps, 1)) < 0.5 * cycle_ns:
+                wraps[i] = 0  # a backlog drained: its cycles pass at least twice as fast as the clock
+        d += 256 * wraps
     np.cumsum(d, out=d)
     d += c0
     out[0] = c0
