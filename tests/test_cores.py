@@ -15,7 +15,7 @@ from hil.protocol.codec import NODE_CONTROLLER, NODE_RECORDER, NodeRole, NodeSta
 from hil.protocol.counters import STATUS_PERIOD_S
 from hil.runtime.contract import Take, Wait
 from hil.runtime.spec import BenchSpec
-from hil.servo.core import STOP_QUIET_PERIODS, ServoCore, Stage
+from hil.servo.core import ServoCore, Stage
 
 from tests.conftest import one_drive_bus
 
@@ -173,32 +173,55 @@ def test_servo_realtime_holds_after_stale_cycles_without_acc_ref():
 
 
 def test_servo_realtime_stop_holds_while_samples_come_and_ends_once_they_stop():
-    """A controlled stop in realtime holds on the DOB loop while samples come, for
-    `servo.stop_hold_s`; once none has come for STOP_QUIET_PERIODS periods (the plant's
-    cycles over) it ends at once, however long the hold had left. Lockstep holds it all."""
+    """A controlled stop holds on the DOB loop for `servo.stop_hold_s`. In realtime, while
+    samples come, whole (a stall of the plant within it does not end it); begun after the
+    samples stopped (the plant's cycles over), it ends `stop_hold_s` after the last one.
+    Lockstep holds it all."""
     hold = spec().cfg.servo.stop_hold_s
     for lockstep in (False, True):
         sp = spec(lockstep=lockstep)
         s, t = running_servo(sp)
         feed(s, "drive", encoder(sp, 0), t + T)
         s.begin_stop(t + T)
-        for k in range(2, 6):  # samples still coming: holding
+        for k in (2, 3, 30):  # samples still coming, then one after a 27 ms stall: holding
             feed(s, "drive", encoder(sp, 0), t + k * T)
-            s.on_frame("control", sp.control.acc_ref(0, 0.0, counter=k - 1))
-        assert not s.done and s.holding
-        t_last = t + 5 * T
-        if lockstep:
-            assert s.next_wakeup() == pytest.approx(t + T + hold)
-            continue
-        assert s.next_wakeup() == pytest.approx(t_last + STOP_QUIET_PERIODS * T)  # before the hold's end
-        assert t_last + STOP_QUIET_PERIODS * T < t + T + hold
-        s.poll(t_last + 1.5 * T)
-        assert not s.done  # one period without a sample is not yet quiet
-        s.poll(t_last + STOP_QUIET_PERIODS * T)
+            s.on_frame("control", sp.control.acc_ref(0, 0.0, counter=s.k - 1))
+            assert not s.done and s.holding
+        assert s.next_wakeup() == pytest.approx(t + T + hold)  # the whole hold
+        s.poll(t + T + hold)
         assert s.done
         s.shutdown()
         names = [n for n, _ in decoded(sp.drive, [f for f in s.take() if f[0] == "drive"])]
         assert names[-2:] == ["Axis0_Set_Input_Torque", "Axis0_Set_Axis_State"]  # zero torque, IDLE
+    for lockstep in (False, True):  # the stop signal comes after the last sample
+        s, t = running_servo(spec(lockstep=lockstep))
+        feed(s, "drive", encoder(sp, 0), t + T)
+        s.begin_stop(t + T + 0.6 * hold)
+        want = t + T + (1.6 if lockstep else 1.0) * hold
+        assert s.next_wakeup() == pytest.approx(want)
+        s.poll(want - 1e-6)
+        assert not s.done
+        s.poll(want)
+        assert s.done
+
+
+def test_servo_realtime_stop_holds_on_a_sample_that_waited_for_it_before_judging_the_quiet():
+    """The servo itself held up (a loaded machine) for longer than `stop_hold_s` after a
+    sample came, within its hold: it holds on that sample, and only then judges from it that
+    nothing has come since."""
+    sp = spec(lockstep=False)
+    hold = sp.cfg.servo.stop_hold_s
+    s, t = running_servo(sp)
+    s.begin_stop(t + 0.6 * hold)  # the hold lasts to t + 1.6 hold
+    s.take()
+    enc = encoder(sp, 0)
+    enc.timestamp = t + T  # it came in time, and the servo reads it late
+    s.on_frame("drive", enc)
+    s.poll(t + T + 1.1 * hold)
+    js = [sig for name, sig in decoded(sp.control, [f for f in s.take() if f[0] == "control"])
+          if name == "JointState_J0"]
+    assert [j["Holding"] for j in js] == [1]  # held on it
+    assert s.done  # and then over: nothing since it, for longer than the hold
 
 
 def test_servo_says_how_to_wait_for_each_input_it_needs():

@@ -15,9 +15,9 @@ in what a servo does on CAN:
   the torque, and NodeStatus every 10 cycles;
 - a controlled stop (`begin_stop`, stop category 1): the axis holds where it is on its own
   DOB loop for `servo.stop_hold_s`, whatever the controller says, then goes IDLE; in
-  realtime sooner, once no encoder sample has come for `STOP_QUIET_PERIODS` periods (the
-  plant's cycles over, the emulator or the drive gone): there is nothing to hold on, and an
-  armed axis fed nothing would trip its watchdog;
+  realtime never longer than that past the last sample it acted on (the plant's cycles
+  over, the emulator or the drive gone: there is nothing to hold on, and an armed axis fed
+  nothing would trip its watchdog), though a sample still to act on is held on first;
 - at any stop: zero torque and IDLE (`shutdown`, safe to call twice).
 
 A runner feeds `on_frame` and calls `poll(now)`; `next_wakeup()` says when `poll` must run
@@ -42,8 +42,6 @@ from hil.protocol.frame import Frame
 from hil.runtime.contract import Take, Wait, fresh
 from hil.runtime.outbox import Outbox
 from hil.runtime.spec import BenchSpec
-
-STOP_QUIET_PERIODS = 2  # realtime: a controlled stop with no sample for this many periods ends
 
 
 class Reference(NamedTuple):
@@ -204,12 +202,14 @@ class ServoCore(Outbox):
             self.events.append(ControlledStop(self.node, self.k, self.stop_hold_s))
 
     def _stop_end(self) -> float:
-        """When the controlled stop ends: at `stop_at`, or in realtime once no sample has come
-        for STOP_QUIET_PERIODS periods, whichever is first."""
-        if self.lockstep:  # samples come at the machine's pace there, not the period's
+        """When the controlled stop ends: at `stop_at`, or in realtime `stop_hold_s` after the
+        last sample acted on, whichever is first: a hold begun after the plant's last cycle
+        is cut short, one with samples coming is whole (the plant's own stalls on a loaded
+        machine, tens of ms, do not end it). A sample still to act on is held on first: the
+        servo may have been held up itself."""
+        if self.lockstep or self.enc:  # lockstep: samples come at the machine's pace, not the period's
             return self.stop_at
-        t_sample = self.enc[-1].timestamp if self.enc else self.t_enc_prev
-        return min(self.stop_at, t_sample + STOP_QUIET_PERIODS * self.p.T)
+        return min(self.stop_at, self.t_enc_prev + self.stop_hold_s)
 
     def next_wakeup(self) -> float | None:
         if self.stage is Stage.DONE:
