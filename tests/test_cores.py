@@ -194,7 +194,8 @@ def test_servo_realtime_stop_holds_while_samples_come_and_ends_once_they_stop():
         names = [n for n, _ in decoded(sp.drive, [f for f in s.take() if f[0] == "drive"])]
         assert names[-2:] == ["Axis0_Set_Input_Torque", "Axis0_Set_Axis_State"]  # zero torque, IDLE
     for lockstep in (False, True):  # the stop signal comes after the last sample
-        s, t = running_servo(spec(lockstep=lockstep))
+        sp = spec(lockstep=lockstep)
+        s, t = running_servo(sp)
         feed(s, "drive", encoder(sp, 0), t + T)
         s.begin_stop(t + T + 0.6 * hold)
         want = t + T + (1.6 if lockstep else 1.0) * hold

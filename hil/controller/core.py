@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil.config import TORQUE_LAWS
 from hil.controller.law import Controller, ControllerInputs, ControllerState
 from hil.errors import DecodeError, NodeFault
 from hil.kinematics import Kinematics
@@ -60,8 +61,8 @@ class ControllerCore(Outbox):
         self.counter = [-1] * self.n  # 8-bit counter of the freshest JointState
         self.kj = [-1] * self.n  # its full cycle, unwrapped
         self.answered = [-1] * self.n  # the cycle of the JointState each joint's last AccRef answered
-        self.acc_ref_names = [f"AccRef_J{j}" for j in range(self.n)]
-        self.torque_ref_names = [f"TorqueRef_J{j}" for j in range(self.n)]
+        ref_message = "TorqueRef" if cfg.control.law in TORQUE_LAWS else "AccRef"  # as the servos take it
+        self.ref_names = [f"{ref_message}_J{j}" for j in range(self.n)]
         groups = -(-self.n // GROUPED["MonitorJoint"])
         self.monitor_joint_names = [f"MonitorJoint_G{g}" for g in range(groups)]
         self.not_sent = NotSentBook()  # realtime: what it skipped for newer cycles
@@ -178,12 +179,11 @@ class ControllerCore(Outbox):
         self.s, out = self.law.step(ControllerState(k, self.s.singular_events),
                                     ControllerInputs(self.q.copy(), self.qd.copy()))
         c = counter(k)
-        ref, make, names = (out.acc_ref, cc.acc_ref, self.acc_ref_names) if out.tau_ref is None else \
-            (out.tau_ref, cc.torque_ref, self.torque_ref_names)
+        ref, make = (out.acc_ref, cc.acc_ref) if out.tau_ref is None else (out.tau_ref, cc.torque_ref)
         for j, kj in enumerate(self.kj):
             if kj > self.answered[j]:
                 if not self.lockstep and 0 <= self.answered[j] < kj - 1:  # overtaken: never answered
-                    self.not_sent.add(names[j], self.answered[j] + 1, kj - self.answered[j] - 1)
+                    self.not_sent.add(self.ref_names[j], self.answered[j] + 1, kj - self.answered[j] - 1)
                 self.answered[j] = kj
                 self.emit(self.bus_of[j], make(j, float(ref[j]), self.counter[j]))
         if out.q_cmd is not None:
