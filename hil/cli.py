@@ -210,6 +210,11 @@ def up(
         typer.echo(f"hil: the log misses {sum(lost.values())} frames that were on the bus "
                    f"({', '.join(f'{bus} {n}' for bus, n in lost.items())}): the recorder fell behind "
                    "(`hil inspect` counts the kernel drops and the frames unrecorded at its stop)", err=True)
+    refused = res.tx_refused
+    if refused:  # frames never on the bus: said even with -q
+        typer.echo(f"hil: the nodes' transmit queues were full and refused {sum(refused.values())} frames "
+                   f"({', '.join(f'{bus} {n}' for bus, n in refused.items())}): a longer queue may help "
+                   "(SocketCAN: `ip link set <if> txqueuelen 1000`); `hil inspect` counts them", err=True)
     skipped, slipped = res.periods_not_run
     if skipped or slipped:
         say(f"hil: not real time: the emulator skipped {skipped} and slipped {slipped} of {res.expected_cycles} "

@@ -603,3 +603,22 @@ def test_a_loss_longer_than_the_counter_is_resolved_by_time_in_realtime(tmp_path
     r = inspect_log(path)
     assert r["frames"]["per_message"]["AccRef_J1"]["lost"] == 300
     assert r["frames"]["per_message"]["AccRef_J0"]["lost"] == 0
+
+
+def test_frames_a_senders_full_transmit_queue_refused_are_counted_per_bus(tmp_path):
+    """`tx_refused` events are cumulative per node and bus: the last (largest) of each counts,
+    summed over the nodes; they stay among `lost` (no receiver had them), and a malformed
+    record counts nothing."""
+    def refused(frames):
+        frames[:] = [f for f in frames if not (f["name"] == "AccRef_J0" and 50 <= f["k"] < 52)]
+
+    path = tmp_path / "refused.mcap"
+    build(path, edit=refused, events=(
+        ("tx_refused", {"node": "controller", "bus": "control", "frames": 1, "ids": {"0x101": 1}}),
+        ("tx_refused", {"node": "controller", "bus": "control", "frames": 2, "ids": {"0x101": 2}}),
+        ("tx_refused", {"node": "servo1", "bus": "control", "frames": 3, "ids": {"0x111": 3}}),
+        ("tx_refused", {"node": "servo1", "bus": "drive", "frames": "many"})))
+    r = inspect_log(path)
+    assert r["frames"]["refused"] == 5
+    assert (r["buses"]["control"]["refused"], r["buses"]["drive"]["refused"]) == (5, 0)
+    assert r["frames"]["per_message"]["AccRef_J0"]["lost"] == 2

@@ -17,6 +17,7 @@ from hil.analysis.servo import servo_figures
 from hil.analysis.timing import cycle_time_check, timing_figures
 from hil.analysis.view import LogView
 from hil.logfile import RUN_JSON_KEYS, SIM_BUS, Log, load
+from hil.logfile.events import tx_refused
 from hil.logfile.model import channels_text
 
 
@@ -34,6 +35,9 @@ def report(log: Log) -> dict:
     channels = dict(buses)  # with the sim channel, for the frame counts
     sim = buses.pop(SIM_BUS, None)  # no real bus: no load, no RTA, not under `buses`
     add_rta(view, buses)  # buses.<bus>.rta: worst-case response times (Davis et al. 2007)
+    refused = tx_refused(log.events)  # what the senders' full transmit queues kept off each bus
+    for name, b in buses.items():
+        b["refused"] = refused.get(name, 0)
     timing = timing_figures(view)
     deviation = deviation_figures(view, warnings)
     dob = dob_figures(view)
@@ -50,6 +54,7 @@ def report(log: Log) -> dict:
                    "kernel_dropped": sum(b["kernel_dropped"] for b in channels.values()),
                    "unrecorded_at_stop": sum(b["unrecorded_at_stop"] for b in channels.values()),
                    "error_frames": sum(b["error_frames"] for b in channels.values()),
+                   "refused": sum(refused.values()),
                    "per_message": per_msg},
         "deviation": deviation,
         "dob": dob,

@@ -64,7 +64,8 @@ def render_text(r: dict, width: int | None = None) -> str:
     con.print(f"frames: lost {f['lost']}  not sent {f.get('not_sent', 0)}  duplicated {f['duplicated']}  "
               f"out of order {f['out_of_order']}  "
               f"corrupt {f['corrupt']}  malformed {f.get('malformed', 0)}  "
-              f"unknown id {f.get('unknown_id', 0)}  error frames {f.get('error_frames', 0)}")
+              f"unknown id {f.get('unknown_id', 0)}  error frames {f.get('error_frames', 0)}"
+              + (f"  refused {f['refused']} (senders' transmit queues full)" if f.get("refused") else ""))
     if r["deviation"]["joint"]:  # a task-space run has no joint command to deviate from
         d = Table(title="joint deviation q_cmd - q (rad)")
         for c in ("joint", "rms", "max", "final"):

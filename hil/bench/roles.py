@@ -10,6 +10,7 @@ from typing import IO
 from hil.errors import HilError
 from hil.runtime.lifecycle import Node
 from hil.runtime.spec import BenchSpec
+from hil.runtime.transmit import patience
 
 ROLES = ("recorder", "emulator", "servo", "controller")
 
@@ -17,7 +18,15 @@ ROLES = ("recorder", "emulator", "servo", "controller")
 def make_node(role: str, spec: BenchSpec, *, joint: int | None = None, out: Path | None = None,
               events_in: IO[str] | None = None, free_run: bool = False, serve_after: bool = False,
               forever: bool = False) -> Node:
-    """The node of `role`, its role's modules imported only now (a servo never loads Pinocchio)."""
+    """The node of `role`, its role's modules imported only now (a servo never loads Pinocchio),
+    with its patience for a full transmit queue (`hil.runtime.transmit`)."""
+    node = _node(role, spec, joint, out, events_in, free_run, serve_after, forever)
+    node.tx.patience_s = patience(spec.lockstep, spec.cfg.period_s, spec.cfg.runtime.lockstep_timeout_s)
+    return node
+
+
+def _node(role: str, spec: BenchSpec, joint: int | None, out: Path | None, events_in: IO[str] | None,
+          free_run: bool, serve_after: bool, forever: bool) -> Node:
     if role == "recorder":
         from hil.recorder.node import RecorderNode
 

@@ -24,12 +24,13 @@ from typing import Callable
 from hil.bench.spawn import NodeProcess, fork_node
 from hil.bench.stops import StopCategory
 from hil.errors import HilError
-from hil.logfile.events import Done, periods_not_run
+from hil.logfile.events import Done, periods_not_run, tx_refused
 from hil.logfile.names import LOCKSTEP, REALTIME
 from hil.runtime.faults import stopping_nodes
 from hil.runtime.lifecycle import GATE_ENV, SUPERVISOR_ENV, BusGroup
 from hil.runtime.spec import BenchSpec
-from hil.transport.bus import open_for, open_send_only, send_frame
+from hil.runtime.transmit import SHUTDOWN_TX_S
+from hil.transport.bus import open_for, open_send_only, send_within
 
 STOP_GRACE_S = 0.8  # SIGTERM -> SIGKILL; keeps Ctrl-C to full stop within about 1 s
 RECORDER_GRACE_S = 5.0  # the recorder drains and finalizes: this long, and longer while it still reports
@@ -87,6 +88,11 @@ class RunResult:
     def periods_not_run(self) -> tuple[int, int]:
         """(skipped, slipped) periods of a realtime emulator (`hil.logfile.events.periods_not_run`)."""
         return periods_not_run(self.events)
+
+    @property
+    def tx_refused(self) -> dict[str, int]:
+        """Frames the nodes' full transmit queues refused, per bus (`hil.logfile.events.tx_refused`)."""
+        return tx_refused(self.events)
 
 
 class Supervisor:
@@ -220,8 +226,8 @@ class Supervisor:
             joint = self.spec.cfg.joints[p.joint]
             node = joint.node_id
             try:
-                send_frame(self.drive_tx[joint.drive_bus], self.estop_frames[node])
-                estop = node
+                if send_within(self.drive_tx[joint.drive_bus], self.estop_frames[node], SHUTDOWN_TX_S):
+                    estop = node
             except Exception:  # noqa: BLE001 - the stop goes on whatever the bus does
                 pass
         category = StopCategory.CONTROLLED if p is None or p.role != "emulator" else StopCategory.UNCONTROLLED

@@ -196,6 +196,32 @@ class FaultInjected(Event):
 
 
 @dataclass(frozen=True, slots=True)
+class TxRefused(Event):
+    """Frames a node's bus refused to send, its transmit queue full (ENOBUFS) past the runner's
+    patience: never on the bus. Cumulative for the node and the bus, `ids` by arbitration ID
+    ("0x1a5"), so the last one a node reports is its total. `hil inspect` counts them as
+    `refused` (among `lost`: no receiver had them)."""
+    name: ClassVar[str] = "tx_refused"
+    bus: str
+    frames: int
+    ids: dict
+
+
+def tx_refused(records: list[dict]) -> dict[str, int]:
+    """Frames refused per bus, over the log's `tx_refused` records (the last, that is the
+    largest, of each node and bus); malformed records count nothing."""
+    last: dict[tuple, int] = {}
+    for r in records:
+        if r.get("event") == TxRefused.name and isinstance(r.get("frames"), int):
+            key = (r.get("node"), r.get("bus"))
+            last[key] = max(last.get(key, 0), r["frames"])
+    out: dict[str, int] = {}
+    for (_node, bus), n in last.items():
+        out[str(bus)] = out.get(str(bus), 0) + n
+    return out
+
+
+@dataclass(frozen=True, slots=True)
 class BusRejoined(Event):
     """A node back on the bus after a bus_off, with the frames it lost both ways."""
     name: ClassVar[str] = "bus_rejoined"

@@ -17,7 +17,7 @@ from hil.recorder.core import RecorderCore
 from hil.recorder.writer import MCAPRecorder, frame_of, open_log
 from hil.runtime.lifecycle import BusGroup, Node
 from hil.runtime.spec import BenchSpec
-from hil.transport.bus import open_for, recv_frame, send_frame
+from hil.transport.bus import open_for, recv_frame
 
 BATCH_S = 0.010  # between two polls at most; its own NodeStatus (every 10 ms) sets the pace. A wake-up
 # costs the recorder about 0.3 ms on the 2-core VM, cold caches included (benchmarks/README.md)
@@ -125,7 +125,7 @@ class RecorderNode(Node):
 
     def _progress(self) -> None:
         for bus, msg in self.core.poll(self.clock.now()):
-            send_frame(self.bus[bus], msg)
+            self.transmit(self.bus, bus, msg)
             msg.timestamp = time.time()
             self.rec.record(bus, msg)  # recorded as sent: a socket does not receive its own frames
 

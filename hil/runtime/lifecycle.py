@@ -24,7 +24,8 @@ import can
 from hil.errors import NodeFault
 from hil.protocol.frame import Frame
 from hil.runtime.realtime import fifo_priority, set_fifo_priority
-from hil.transport.bus import recv_frame, send_frame
+from hil.runtime.transmit import SHUTDOWN_TX_S, Transmitter
+from hil.transport.bus import recv_frame
 
 PR_SET_TIMERSLACK = 29
 
@@ -212,6 +213,8 @@ class Node:
         self._shut = False
         self.cycle = 0
         self.crash_at: int | None = None  # an injected kill's cycle (`with_faults`)
+        self.tx = Transmitter(now=self.clock.now)  # its patience set for the run (`hil.bench.roles`)
+        self.stopping = False  # deactivating: every last frame is tried, a bus's failure faults nothing more
         self.rt = False  # --rt: SCHED_FIFO, affinity and locked memory where permitted
         self.calm_priority: int | None = None  # --rt: its SCHED_FIFO priority outside urgent waits (`serve`)
         # start-up phases (monotonic): the interpreter up (`hil.cli.STARTED`), the node built
@@ -239,11 +242,18 @@ class Node:
         self.crash_at = crash_cycle(spec, self.name)
         return faulted(core, spec, self.clock.now)
 
-    @staticmethod
-    def send_now(core, buses: dict[str, can.BusABC]) -> None:
+    def send_now(self, core, buses: dict[str, can.BusABC]) -> None:
         """From now on each frame the core makes goes on its bus at once, not at the next
         `flush` (`Outbox.send_now`)."""
-        core.send_now = lambda bus, msg: send_frame(buses[bus], msg)
+        core.send_now = lambda bus, msg: self.transmit(buses, bus, msg)
+
+    def transmit(self, buses: dict[str, can.BusABC], bus: str, msg: Frame) -> None:
+        """One frame on its bus (`Transmitter.send`: a full transmit queue is waited on, then
+        the frame refused and counted); a bus that cannot be sent on is the node's fault, but
+        for the frames of its stop, which are each tried in turn (torque off, then the axis idle)."""
+        why = self.tx.send(buses, bus, msg)
+        if why is not None and not self.stopping:
+            raise NodeFault(self.name, self.cycle, why)
 
     def flush(self, core, buses: dict[str, can.BusABC]) -> None:
         """Send what the core has still to send, and report its events."""
@@ -252,10 +262,11 @@ class Node:
             self.status.event("fault_injected", kind="kill", target=self.name, cycle=core.k)
             os.kill(os.getpid(), signal.SIGKILL)
         for bus, msg in core.take():
-            send_frame(buses[bus], msg)
-        for ev in core.events:
+            self.transmit(buses, bus, msg)
+        for ev in (*core.events, *self.tx.events):
             self.status.event(ev.name, **ev.fields(self.wall_ns))
         core.events.clear()
+        self.tx.events.clear()
         self.cycle = max(core.k, 0)
 
     def wall_ns(self, t: float) -> int:
@@ -369,8 +380,12 @@ class Node:
             raise
         finally:
             try:
+                self.stopping, self.tx.patience_s = True, SHUTDOWN_TX_S  # the last frames wait a little
                 self.deactivate()
             finally:
+                self.tx.report()
+                for ev in self.tx.events:
+                    self.status.event(ev.name, **ev.fields())
                 self.shutdown()
                 if self.rt:
                     from hil.runtime.realtime import leave_rt

@@ -56,6 +56,39 @@ def send_frame(bus: can.BusABC, frame: Frame) -> None:
         bus.send(to_message(frame))
 
 
+# A full transmit queue: the kernel's qdisc refused the frame (ENOBUFS: more frames queued than
+# the interface's txqueuelen), the socket's send buffer is full (EAGAIN), or python-can's own
+# wait for it ran out (its words, with no errno). The frame is not on the bus; a later one may be.
+TX_FULL_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN})
+TX_FULL_TEXT = "Transmit buffer full"
+TX_RETRY_S = 5e-5  # between two tries: a classic frame takes 50-250 us on a 0.5-1 Mbit/s bus
+
+
+def tx_full(exc: can.CanError) -> bool:
+    """The send failed only because the interface's transmit queue was full."""
+    return exc.error_code in TX_FULL_ERRNOS or (exc.error_code is None and str(exc) == TX_FULL_TEXT)
+
+
+def send_within(bus: can.BusABC, frame: Frame, patience_s: float) -> bool:
+    """Send `frame`, trying again while the transmit queue is full, for up to `patience_s`.
+    True once sent; False if the queue stayed full (the frame is not on the bus). Any other
+    failure raises its can.CanError."""
+    deadline = None
+    while True:
+        try:
+            send_frame(bus, frame)
+            return True
+        except can.CanError as exc:
+            if not tx_full(exc):
+                raise
+        now = time.monotonic()
+        if deadline is None:
+            deadline = now + patience_s
+        if now >= deadline:
+            return False
+        time.sleep(min(TX_RETRY_S, deadline - now))
+
+
 def recv_frame(bus: can.BusABC, timeout: float | None) -> Frame | None:
     """The bus's next frame as a Frame, waiting up to `timeout`; None if none came. The udp
     backend builds the Frame itself (`LoopbackUdpBus.recv_frame`: no can.Message made); any

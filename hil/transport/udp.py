@@ -183,7 +183,7 @@ class LoopbackUdpBus(BusABC):
         try:
             self._tx.sendto(datagram, self._addr)
         except OSError as exc:
-            raise can.CanOperationError(f"hil_udp send: {exc}") from exc
+            raise can.CanOperationError(f"hil_udp send: {exc}", exc.errno) from exc
 
     def _read(self, block: bool) -> dict | None:
         """One datagram, unpacked with its keys as bytes (`raw`: no key decoded), and the kernel's

@@ -358,6 +358,63 @@ def _():
     return {"was_up": bool(down), "now_up": bool(up)}
 
 
+@step("tx_full")
+def _():
+    # A vcan whose qdisc holds 3 frames for 200 ms (netem): past that the kernel refuses a frame
+    # (ENOBUFS), as a CAN adapter's txqueuelen does. The runner's Transmitter against it.
+    import hil.transport.bus as hb
+    from hil.config import BusConfig
+    from hil.errors import NodeFault
+    from hil.protocol.frame import Frame
+    from hil.runtime.lifecycle import Node
+    from hil.runtime.transmit import Transmitter
+
+    for argv in (["modprobe", "sch_netem"], ["ip", "link", "add", "dev", "vcanq", "type", "vcan"],
+                 ["ip", "link", "set", "up", "vcanq"],
+                 ["tc", "qdisc", "add", "dev", "vcanq", "root", "netem", "delay", "200ms", "limit", "3"]):
+        subprocess.run(argv, check=True, capture_output=True)
+    rb = hb.resolve("drive", BusConfig(channel="vcanq", udp_port=50000), "socketcan")
+    tx_bus, rx_bus = hb.open_bus(rb), hb.open_bus(rb)
+    buses = {"drive": tx_bus}
+    res = {}
+    impatient = Transmitter(patience_s=0.0)
+    for i in range(8):
+        impatient.send(buses, "drive", Frame(0x100 + i, bytes([i])))
+    impatient.report()
+    res["impatient_refused"] = dict(impatient.refused.get("drive", {}))
+    res["impatient_events"] = [e.fields() for e in impatient.events]
+    time.sleep(0.5)
+    patient = Transmitter(patience_s=2.0)
+    for i in range(8):
+        patient.send(buses, "drive", Frame(0x200 + i, bytes([i])))
+    res["patient_refused"] = dict(patient.refused.get("drive", {}))
+    time.sleep(0.5)
+    got = []
+    while (m := rx_bus.recv(0.5)) is not None:
+        got.append(m.arbitration_id)
+    res["received"] = got
+    # a queue that does not drain: every frame refused, a fault once TX_STALL_S has passed
+    subprocess.run(["tc", "qdisc", "change", "dev", "vcanq", "root", "netem", "delay", "10s", "limit", "1"],
+                   check=True, capture_output=True)
+    stalled, why, t0 = Transmitter(patience_s=0.0), None, time.monotonic()
+    while why is None and time.monotonic() - t0 < 5.0:
+        why = stalled.send(buses, "drive", Frame(0x300, b"\x00"))
+        time.sleep(0.005)
+    res["stall"] = why
+    res["stall_after_s"] = round(time.monotonic() - t0, 3)
+    subprocess.run(["ip", "link", "set", "vcanq", "down"], check=True)
+    node = Node(stop=False)
+    node.name = "servo0"
+    try:
+        node.transmit(buses, "drive", Frame(0x301, b"\x00"))
+        res["down"] = "sent"
+    except NodeFault as f:
+        res["down"] = str(f)
+    for b in (tx_bus, rx_bus):
+        b.shutdown()
+    return res
+
+
 # A stock ODrive client (tests/odrive_client.py: ODrive's DBC and cantools only) against a
 # stand-alone free-running emulator on vcan1, with candump -L watching the RTR ids of node 0
 # (kernel filters, so it wakes only for the requests and their answers). The client starts
@@ -678,6 +735,28 @@ def test_fd_64_byte_frame_with_brs_crosses_vcan0(vm):
 def test_open_bus_brings_a_down_vcan_up(vm):
     s = _step(vm, "bring_up")
     assert (s["was_up"], s["now_up"]) == (False, True), s
+
+
+def test_a_full_transmit_queue_is_waited_on_counted_and_a_stalled_one_is_a_fault(vm):
+    """The kernel's ENOBUFS, from a vcan whose netem qdisc holds 3 frames 200 ms: without patience the
+    runner refuses the rest of a burst of 8 and counts them by ID; with it, all 8 reach the bus;
+    a queue that never drains is a fault after TX_STALL_S that names the fix; the interface down
+    is a fault at once, in the kernel's words."""
+    from hil.runtime.transmit import TX_STALL_S
+
+    s = _step(vm, "tx_full")
+    assert "crash" not in s, s
+    refused = s["impatient_refused"]
+    assert sum(refused.values()) >= 3 and "0x100" not in refused, s  # the first ones fit the queue
+    assert s["impatient_events"][-1]["frames"] == sum(refused.values()), s
+    assert s["patient_refused"] == {}, s
+    sent_first = [0x100 + i for i in range(8) if f"0x{0x100 + i:x}" not in refused]
+    assert s["received"] == sent_first + [0x200 + i for i in range(8)], s
+    assert s["stall"] and "the drive bus (socketcan channel 'vcanq') refused every frame for" in s["stall"], s
+    assert "sudo ip link set vcanq txqueuelen 1000" in s["stall"], s
+    assert TX_STALL_S <= s["stall_after_s"] < 5.0, s
+    assert "cannot send on the drive bus (socketcan channel 'vcanq')" in s["down"], s
+    assert "Network is down" in s["down"], s
 
 
 def _odrive(vm) -> dict:
