@@ -37,6 +37,10 @@ def patience(lockstep: bool, period_s: float, lockstep_timeout_s: float) -> floa
     return lockstep_timeout_s if lockstep else REALTIME_PATIENCE_PERIODS * period_s
 
 
+def _cannot(b: can.BusABC, bus: str, exc: can.CanError) -> str:
+    return f"cannot send on the {bus} bus ({b.channel_info}): {exc}"
+
+
 class Transmitter:
     """Puts a node's frames on its buses (`send`), and keeps what the buses refused."""
 
@@ -56,9 +60,7 @@ class Transmitter:
         try:
             send_frame(b, msg)
         except can.CanError as exc:
-            if not tx_full(exc):
-                return f"cannot send on the {bus} bus ({b.channel_info}): {exc}"
-            return self._full(b, bus, msg)
+            return self._full(b, bus, msg) if tx_full(exc) else _cannot(b, bus, exc)
         if self._streak:
             self._streak.pop(bus, None)
         return None
@@ -70,7 +72,7 @@ class Transmitter:
                 self._streak.pop(bus, None)
                 return None
         except can.CanError as exc:
-            return f"cannot send on the {bus} bus ({b.channel_info}): {exc}"
+            return _cannot(b, bus, exc)
         now = self.now()
         self.refused.setdefault(bus, Counter())[f"0x{msg.arbitration_id:x}"] += 1
         since = self._streak.setdefault(bus, t_first)
