@@ -501,10 +501,14 @@ def load(ref: str) -> tuple[Config, str]:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(source, f"valid YAML ({exc.__class__.__name__}: {exc})") from None
-    if isinstance(data, dict) and "extends" in data:  # a scenario on top of another one
+    seen = [ref]
+    while isinstance(data, dict) and "extends" in data:  # a scenario on top of another one, which may extend
         base = data.pop("extends")
         if base not in scenario_names():
             raise ConfigError(f"{source}:extends", f"one of {', '.join(scenario_names())}", base)
+        if base in seen:
+            raise ConfigError(f"{source}:extends", "no scenario that extends itself", " -> ".join([*seen, base]))
+        seen.append(base)
         data = _merged(yaml.safe_load((resources.files("hil") / "scenarios" / f"{base}.yaml").read_text()), data)
     return from_dict(data, source), text
 

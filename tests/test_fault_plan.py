@@ -141,6 +141,16 @@ def test_a_scenario_extends_another_and_overrides_what_it_names(tmp_path):
         config.load(str(p))
 
 
+def test_a_scenario_extends_one_that_extends_another(tmp_path):
+    p = tmp_path / "mine.yaml"
+    p.write_text("extends: fault-babble\nname: mine\nduration_s: 1.3\n")
+    cfg, _ = config.load(str(p))
+    babble, fig15 = config.load("fault-babble")[0], config.load("paper-fig15")[0]
+    assert babble.faults and cfg.faults == babble.faults and cfg.limits == babble.limits  # from fault-babble
+    assert cfg.trajectory == fig15.trajectory and cfg.emulator.payload == fig15.emulator.payload  # from its base
+    assert cfg.name == "mine" and cfg.duration_s == 1.3
+
+
 def test_a_fault_needs_its_target_and_a_time():
     with pytest.raises(ConfigError, match="needs node"):
         spec_with([{"kind": "kill", "at_s": 1.0}])
