@@ -212,9 +212,10 @@ def up(
                    "(`hil inspect` counts the kernel drops and the frames unrecorded at its stop)", err=True)
     refused = res.tx_refused
     if refused:  # frames never on the bus: said even with -q
+        longer = "the wire model: buses.<bus>.txqueuelen" if wire else "SocketCAN: `ip link set <if> txqueuelen 1000`"
         typer.echo(f"hil: the nodes' transmit queues were full and refused {sum(refused.values())} frames "
                    f"({', '.join(f'{bus} {n}' for bus, n in refused.items())}): a longer queue may help "
-                   "(SocketCAN: `ip link set <if> txqueuelen 1000`); `hil inspect` counts them", err=True)
+                   f"({longer}); `hil inspect` counts them", err=True)
     skipped, slipped = res.periods_not_run
     if skipped or slipped:
         say(f"hil: not real time: the emulator skipped {skipped} and slipped {slipped} of {res.expected_cycles} "

@@ -230,6 +230,7 @@ class BusConfig(_Strict):
     bitrate: int = Field(1_000_000, gt=0)  # bit/s, nominal: the load is figured at it
     data_bitrate: int | None = None  # CAN FD data phase; None = classic CAN
     udp_port: int = Field(ge=1024, le=65535)  # the udp backend's port
+    txqueuelen: int = Field(10, ge=1)  # --wire: frames a sender's queue holds (Linux's, 10 on CAN adapters); more are refused
 
 
 EXTRA_BUS = re.compile(r"(control|drive)\d+")  # further buses: control1, ..., drive2, ...

@@ -169,3 +169,56 @@ def test_an_overloaded_plan_is_refused_and_on_the_wire_model_misses_its_deadline
         for (t0, *_), (t1, n, fd, ext) in zip(ends, ends[1:]):
             c = transmission_time(n, ext, fd, fd, rate["bitrate"], rate["data_bitrate"])
             assert t1 - t0 >= c * 10**9 - 500, (bus, t0, t1)  # log times are float seconds: 0.24 us apart here
+
+
+def _babble_plan(tmp_path: Path, **buses) -> tuple[Path, dict]:
+    """fault-babble, short: its babble (the emulator's frames of ID 0x000) within the run."""
+    cfg, _ = config.load("fault-babble")
+    babble = next(f for f in cfg.faults if f.kind == "babble")
+    doc = {"extends": "fault-babble", "name": "babble-wire", "duration_s": 1.3, "limits": [],
+           "buses": {bus: {**cfg.buses.all()[bus].model_dump(mode="json"), **kw} for bus, kw in buses.items()}}
+    path = tmp_path / "babble-wire.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path, {"offered": babble.frames_per_cycle * round(babble.duration_s / cfg.period_s)}
+
+
+def test_on_the_wire_model_a_full_transmit_queue_refuses_what_it_cannot_hold(tmp_path):
+    """A babbler offers 40 frames a cycle; its queue holds txqueuelen (10), the rest are refused,
+    counted, and never on the bus: on the log (read with the mcap library) the babble's frames
+    and the refused ones add up to what it offered. `hil up` says so and names the setting."""
+    from tests.conftest import run_hil
+
+    plan, babble = _babble_plan(tmp_path)
+    r = run_hil("up", str(plan), "--engine", "inproc", "--wire", "--out", str(tmp_path / "run"))
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stderr.splitlines() if "transmit queues were full" in ln)
+    assert "buses.<bus>.txqueuelen" in line
+    log = Path(r.stdout.strip().splitlines()[-1])
+    on_bus = 0
+    with open(log, "rb") as fh:
+        for _, ch, msg in make_reader(fh).iter_messages(topics=["/can/control"]):
+            on_bus += json.loads(msg.data)["id"] == 0x000
+    events = [json.loads(m.data) for _, _, m in make_reader(open(log, "rb")).iter_messages(topics=["/hil/events"])]
+    refused = [e for e in events if e["event"] == "tx_refused" and e["node"] == "emulator"]
+    assert 0 < on_bus < babble["offered"]
+    assert on_bus + refused[-1]["ids"]["0x0"] == babble["offered"]
+    rep = inspect_json(str(log))
+    assert rep["frames"]["refused"] == rep["buses"]["control"]["refused"] >= refused[-1]["frames"]
+    assert f"control {rep['frames']['refused']}" in line
+
+
+def test_on_the_wire_model_a_sender_refused_every_frame_faults_and_every_axis_ends_idle(tmp_path):
+    """With queues of 40, the babbler keeps the control bus busy for good (40 frames take longer
+    than a period): the other senders' queues fill and stay full, and the first refused every
+    frame for TX_STALL_S faults, naming the bus and its setting; the axes end IDLE."""
+    from tests.conftest import run_hil
+
+    plan, _ = _babble_plan(tmp_path, control={"txqueuelen": 40})
+    r = run_hil("up", str(plan), "--engine", "inproc", "--wire", "--out", str(tmp_path / "run"))
+    assert r.returncode != 0
+    assert "the control bus refused every frame for 10" in r.stderr, r.stderr
+    assert "buses.control.txqueuelen, 40 frames" in r.stderr
+    log = next((tmp_path / "run").glob("*.mcap"))
+    f = inspect_json(str(log))["faults"]
+    assert "the control bus refused every frame" in f["reason"], f
+    assert f["safe_ms"] and all(v is not None for v in f["safe_ms"].values()), f  # every axis ended IDLE

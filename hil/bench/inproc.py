@@ -23,9 +23,12 @@ logic (the spec is not lockstep: the emulator samples at t0 + k T and steps the 
 cutoff with what came, the controller gathers for T/2, each servo acts on its freshest sample),
 on virtual time, deterministic. Each real bus is a `Wire` (`hil.bench.wire`): a frame a core
 sends is queued on its bus at the virtual time the core acted, serialized at the bus's bit rate,
-arbitrated by ID, and delivered at its end of frame; the cores themselves take no time. So the
-log shows the latencies, stale inputs and deadline misses the wires alone would cause, and an
-overloaded plan misses where a real bus would. The sim channel is no real bus: its frames are
+arbitrated by ID, and delivered at its end of frame; the cores themselves take no time. Each
+sender's queue on a wire holds `buses.<bus>.txqueuelen` frames, as a real interface's: beyond that
+a frame is refused and counted (`TxRefused`), and a sender refused every frame for a while faults,
+as a runner on SocketCAN does (`hil.runtime.transmit`). So the log shows the latencies, stale
+inputs, deadline misses and refused frames the wires alone would cause, and an overloaded plan
+misses where a real bus would. The sim channel is no real bus: its frames are
 delivered at once.
 """
 
@@ -47,6 +50,7 @@ from hil.logfile.names import LOCKSTEP, REALTIME, WIRE_MODEL
 from hil.recorder.forked import ForkedRecorder
 from hil.runtime.faults import faulted, stopping_nodes
 from hil.runtime.spec import SIM_BUS, BenchSpec
+from hil.runtime.transmit import Refusals
 from hil.servo.core import ServoCore
 
 HOP_S = 1e-6  # virtual time a delivered frame takes
@@ -83,6 +87,13 @@ class InprocEngine:
         self.recorder: ForkedRecorder | None = None
         self.wires = WireSet.of({b: (rb.bitrate, rb.data_bitrate) for b, rb in spec.buses.items()
                                  if b != SIM_BUS}) if wire else None
+        # each sender's transmit queue on each wire: its depth, the frames in it (by sender and
+        # bus, and each frame's sender while it is queued), and what a full one refused
+        self.txqueuelen = {b: spec.cfg.buses.all()[b].txqueuelen for b in self.wires or ()}
+        self._queued: dict[tuple[str, str], int] = {}
+        self._sender: dict[int, tuple[str, str]] = {}
+        self.refusals: dict[str, Refusals] = {}
+        self.stopping = False
 
     # --------------------------------------------------------------- plumbing
     def _event(self, node: str, name: str, fields: dict) -> None:
@@ -96,15 +107,43 @@ class InprocEngine:
         if out and self.wires is not None:  # onto the wires, at the time it acted
             for bus, msg in out:
                 if bus in self.wires:
-                    self.wires.queue(self.now, bus, msg)
+                    self._to_wire(core, bus, msg)
                 else:
                     self.queue.append((bus, msg))
         elif out:
             self.queue.extend(out)
         if core.events:
-            for ev in core.events:
-                self._event(core.name, ev.name, ev.fields(self._wall_ns))
-            core.events.clear()
+            self._events(core.name, core.events)
+
+    def _to_wire(self, core, bus: str, msg) -> None:
+        """`msg` into its sender's transmit queue on `bus`'s wire; refused and counted when the queue
+        is full (`buses.<bus>.txqueuelen`), as a runner refuses it on a real interface, and a
+        fault once every frame of the sender's there has been refused for TX_STALL_S. No patience:
+        the cores take no time. At a stop nothing is refused (a runner's last frames wait
+        SHUTDOWN_TX_S, longer than a queue takes to drain)."""
+        key = (core.name, bus)
+        n = self._queued.get(key, 0)
+        book = self.refusals.get(core.name)
+        if n >= self.txqueuelen[bus] and not self.stopping:
+            if book is None:
+                book = self.refusals[core.name] = Refusals()
+            stalled = book.refuse(bus, msg.arbitration_id, self.now, self.now)
+            self._events(core.name, book.events)
+            if stalled is not None:
+                raise NodeFault(core.name, getattr(core, "k", 0), (
+                    f"the {bus} bus refused every frame for {1e3 * stalled:.0f} ms: its transmit queue "
+                    f"(buses.{bus}.txqueuelen, {n} frames) stays full, the wire carrying other frames first"))
+            return
+        if book is not None:
+            book.sent(bus)
+        self._queued[key] = n + 1
+        self._sender[id(msg)] = key
+        self.wires.queue(self.now, bus, msg)
+
+    def _events(self, node: str, events: list) -> None:
+        for ev in events:
+            self._event(node, ev.name, ev.fields(self._wall_ns))
+        events.clear()
 
     def _wall_ns(self, t: float) -> int:
         """A time on the virtual clock, on the wall clock as the log has it."""
@@ -150,7 +189,10 @@ class InprocEngine:
         if t is None:
             return False
         self.now = max(self.now, float(t))
-        self.queue.extend((bus, msg) for _end, bus, msg in self.wires.deliver(t))
+        queued, sender = self._queued, self._sender
+        for _end, bus, msg in self.wires.deliver(t):
+            queued[sender.pop(id(msg))] -= 1
+            self.queue.append((bus, msg))
         self._deliver(poll)
         return True
 
@@ -226,6 +268,7 @@ class InprocEngine:
     def _stop(self) -> None:
         """Reverse start order, as the processes engine: every servo's axis torque-free and
         IDLE, delivered to the drives; then the recorder finalizes the file."""
+        self.stopping = True
         try:
             for s in reversed(self.servos):
                 s.shutdown()
@@ -234,5 +277,8 @@ class InprocEngine:
             self.emulator.stop()  # the drives act on the commands now (lockstep latches some)
             self._collect(self.emulator)
             self._drain()
+            for node, book in self.refusals.items():
+                book.report(self.now)
+                self._events(node, book.events)
         finally:
             self.recorder.finalize()

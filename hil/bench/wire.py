@@ -21,7 +21,8 @@ goes through once, first time); the bit-level arbitration of simultaneous SOFs b
 priority order (resynchronization, oscillator tolerance, a frame queued in the same bit cell);
 the frame's real bit pattern (worst-case stuffing throughout, never the actual stuff bits); a
 node controller's own transmit buffers (every queued frame is offered at once, as if each node had
-a priority-ordered queue of unlimited depth: no priority inversion, no drops).
+a priority-ordered queue: no priority inversion; the in-process engine bounds each sender's queue
+before a frame reaches the wire, `buses.<bus>.txqueuelen`).
 
 Time: kept in integer ticks of 1 / lcm(1e9, bit rates) s (1 ns at the usual rates, finer
 where a bit time is no whole number of ns), exact, so ties and order are deterministic; callers'
