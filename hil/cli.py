@@ -106,6 +106,19 @@ def _interrupted(*_a) -> None:
     os._exit(130)
 
 
+def refused_line(refused: dict[str, int], buses: dict, wire: bool) -> str:
+    """`hil up`'s line for the frames the nodes' full transmit queues refused: per bus, and
+    how to lengthen each queue (the wire model's setting, or the SocketCAN interface's)."""
+    if wire:
+        longer = ", ".join(f"buses.{bus}.txqueuelen" for bus in refused)
+    else:
+        longer = ", ".join(f"`sudo ip link set {rb.channel} txqueuelen 1000`" for bus in refused
+                           if (rb := buses.get(bus)) is not None and rb.backend == "socketcan")
+    return (f"hil: the nodes' transmit queues were full and refused {sum(refused.values())} frames "
+            f"({', '.join(f'{bus} {n}' for bus, n in refused.items())}): a longer queue may help "
+            f"({longer or 'in the interface driver'}); `hil inspect` counts them")
+
+
 @app.command()
 def up(
     scenario: Annotated[str, typer.Argument(help="scenario name (paper-fig15, paper-fig16, ...) or YAML file",
@@ -212,10 +225,7 @@ def up(
                    "(`hil inspect` counts the kernel drops and the frames unrecorded at its stop)", err=True)
     refused = res.tx_refused
     if refused:  # frames never on the bus: said even with -q
-        longer = "the wire model: buses.<bus>.txqueuelen" if wire else "SocketCAN: `ip link set <if> txqueuelen 1000`"
-        typer.echo(f"hil: the nodes' transmit queues were full and refused {sum(refused.values())} frames "
-                   f"({', '.join(f'{bus} {n}' for bus, n in refused.items())}): a longer queue may help "
-                   f"({longer}); `hil inspect` counts them", err=True)
+        typer.echo(refused_line(refused, spec.buses, wire), err=True)
     skipped, slipped = res.periods_not_run
     if skipped or slipped:
         say(f"hil: not real time: the emulator skipped {skipped} and slipped {slipped} of {res.expected_cycles} "

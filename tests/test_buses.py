@@ -192,7 +192,7 @@ def test_on_the_wire_model_a_full_transmit_queue_refuses_what_it_cannot_hold(tmp
     r = run_hil("up", str(plan), "--engine", "inproc", "--wire", "--out", str(tmp_path / "run"))
     assert r.returncode == 0, r.stderr
     line = next(ln for ln in r.stderr.splitlines() if "transmit queues were full" in ln)
-    assert "buses.<bus>.txqueuelen" in line
+    assert "a longer queue may help (buses.control.txqueuelen)" in line
     log = Path(r.stdout.strip().splitlines()[-1])
     on_bus = 0
     with open(log, "rb") as fh:

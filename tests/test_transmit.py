@@ -132,3 +132,17 @@ def test_a_stopping_node_tries_each_of_its_last_frames_whatever_the_bus_did():
     for i in (0x00E, 0x007):
         node.transmit({"drive": bus}, "drive", frame(i))
     assert bus.sent == [0x007]
+
+
+def test_hil_up_says_per_bus_what_was_refused_and_how_to_lengthen_that_queue():
+    from hil.cli import refused_line
+    from hil.transport.bus import ResolvedBus
+
+    buses = {"control": ResolvedBus("control", "socketcan", "can0", True, 1_000_000, 5_000_000),
+             "drive": ResolvedBus("drive", "pcan", "PCAN_USBBUS1", False, 1_000_000, None)}
+    line = refused_line({"control": 3, "drive": 2}, buses, wire=False)
+    assert "refused 5 frames (control 3, drive 2)" in line
+    assert "(`sudo ip link set can0 txqueuelen 1000`)" in line and "PCAN_USBBUS1" not in line
+    assert "(in the interface driver)" in refused_line({"drive": 2}, buses, wire=False)
+    assert "(buses.control.txqueuelen, buses.drive.txqueuelen)" in refused_line({"control": 3, "drive": 2}, buses,
+                                                                                 wire=True)
