@@ -194,11 +194,11 @@ def test_on_the_wire_model_a_full_transmit_queue_refuses_what_it_cannot_hold(tmp
     line = next(ln for ln in r.stderr.splitlines() if "transmit queues were full" in ln)
     assert "a longer queue may help (buses.control.txqueuelen)" in line
     log = Path(r.stdout.strip().splitlines()[-1])
-    on_bus = 0
     with open(log, "rb") as fh:
-        for _, ch, msg in make_reader(fh).iter_messages(topics=["/can/control"]):
-            on_bus += json.loads(msg.data)["id"] == 0x000
-    events = [json.loads(m.data) for _, _, m in make_reader(open(log, "rb")).iter_messages(topics=["/hil/events"])]
+        on_bus = sum(json.loads(m.data)["id"] == 0x000
+                     for _, _, m in make_reader(fh).iter_messages(topics=["/can/control"]))
+        fh.seek(0)
+        events = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=["/hil/events"])]
     refused = [e for e in events if e["event"] == "tx_refused" and e["node"] == "emulator"]
     assert 0 < on_bus < babble["offered"]
     assert on_bus + refused[-1]["ids"]["0x0"] == babble["offered"]
