@@ -263,11 +263,15 @@ class Node:
             os.kill(os.getpid(), signal.SIGKILL)
         for bus, msg in core.take():
             self.transmit(buses, bus, msg)
-        for ev in (*core.events, *self.tx.events):
-            self.status.event(ev.name, **ev.fields(self.wall_ns))
-        core.events.clear()
-        self.tx.events.clear()
+        self.report_events(core.events)
+        self.report_events(self.tx.events)
         self.cycle = max(core.k, 0)
+
+    def report_events(self, events: list) -> None:
+        """Each typed event on the status stream, its times on the wall clock; the list emptied."""
+        for ev in events:
+            self.status.event(ev.name, **ev.fields(self.wall_ns))
+        events.clear()
 
     def wall_ns(self, t: float) -> int:
         """A time on this node's clock, on the wall clock (ns), as the log holds times."""
@@ -384,8 +388,7 @@ class Node:
                 self.deactivate()
             finally:
                 self.tx.report()
-                for ev in self.tx.events:
-                    self.status.event(ev.name, **ev.fields())
+                self.report_events(self.tx.events)
                 self.shutdown()
                 if self.rt:
                     from hil.runtime.realtime import leave_rt
